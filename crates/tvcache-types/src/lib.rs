@@ -1,0 +1,34 @@
+//! The small vocabulary that every tvcache crate speaks.
+//!
+//! The algorithm crates (patch similarity, head filtering, layer selection, the cache store) and
+//! the burn model never depend on each other; they meet here. Everything in this crate is plain
+//! data with validating constructors, so a value that exists is a value that is valid:
+//!
+//! - [`VisualGrid`]: how camera frames are cut into square patches (paper §III-B).
+//! - [`TokenLayout`]: where BOS, visual, text, proprio and action tokens sit in a sequence.
+//! - [`Retention`]: a token-retention ratio `r ∈ (0, 1]` and the budgets derived from it.
+//! - [`TokenSet`]: a sorted set of visual-token indices.
+//! - [`TextVisionAttention`]: a read-only `[heads, text, vision]` attention block `C_l` (§III-C).
+//! - [`Plan`]: the fate of every visual token at every layer (compute, reuse or drop), the
+//!   contract between the methods that decide and the model that executes.
+//! - [`entropy`]: the Shannon entropy of attention rows used by eqs. (2) and (3).
+//! - [`stats`]: medians and percentiles shared by reports and benchmarks.
+#![deny(missing_docs)]
+
+mod attention;
+pub mod entropy;
+mod error;
+mod grid;
+mod layout;
+mod plan;
+mod retention;
+pub mod stats;
+mod token_set;
+
+pub use attention::TextVisionAttention;
+pub use error::TypesError;
+pub use grid::VisualGrid;
+pub use layout::TokenLayout;
+pub use plan::{Fate, Plan};
+pub use retention::Retention;
+pub use token_set::TokenSet;
