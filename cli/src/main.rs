@@ -1,1 +1,47 @@
-fn main() {}
+//! `tvcache`: training-free visual-token caching for VLA inference, from the command line.
+
+mod backbone;
+mod flops;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Training-free visual-token caching for Vision-Language-Action inference.
+#[derive(Debug, Parser)]
+#[command(name = "tvcache", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the LLaMA backbone alone, e.g. to hold the port against transformers.
+    #[command(subcommand)]
+    Backbone(backbone::BackboneCommand),
+    /// FLOPs of a model or preset under a reuse/drop schedule, exact and by the papers' convention.
+    Flops(flops::FlopsArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            // clap prints help and version to stdout with exit 0, usage errors to stderr with 2.
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+        }
+    };
+    let result = match cli.command {
+        Command::Backbone(cmd) => backbone::run(cmd),
+        Command::Flops(args) => flops::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

@@ -16,10 +16,16 @@ pub struct TextVisionAttention<'a> {
 impl<'a> TextVisionAttention<'a> {
     /// Wraps a `[heads, text, vision]` view after checking its values.
     pub fn new(view: ArrayView3<'a, f32>) -> Result<Self, TypesError> {
-        if let Some(((head, text, vision), &value)) =
-            view.indexed_iter().find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+        if let Some(((head, text, vision), &value)) = view
+            .indexed_iter()
+            .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
         {
-            return Err(TypesError::AttentionValue { head, text, vision, value });
+            return Err(TypesError::AttentionValue {
+                head,
+                text,
+                vision,
+                value,
+            });
         }
         Ok(TextVisionAttention { view })
     }
@@ -60,7 +66,15 @@ mod tests {
         let mut a = Array3::<f32>::zeros((2, 3, 4));
         a[[1, 2, 3]] = f32::NAN;
         let err = TextVisionAttention::new(a.view()).unwrap_err();
-        assert!(matches!(err, TypesError::AttentionValue { head: 1, text: 2, vision: 3, .. }));
+        assert!(matches!(
+            err,
+            TypesError::AttentionValue {
+                head: 1,
+                text: 2,
+                vision: 3,
+                ..
+            }
+        ));
         a[[1, 2, 3]] = -0.5;
         assert!(TextVisionAttention::new(a.view()).is_err());
     }

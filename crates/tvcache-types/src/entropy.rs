@@ -7,43 +7,58 @@
 
 /// `ln x` for positive normal `x`, branch-free and vectorisable; relative error below 1e-6.
 ///
-/// Splits `x = m · 2^e` with `m ∈ [√½, √2)` and evaluates `ln m = 2·atanh(t)`,
-/// `t = (m − 1)/(m + 1)`, by its odd series to `t⁹` (`|t| ≤ 0.172`, truncation < 1e-9).
+/// Splits `x = m · 2^e` with `m ∈ [√½, √2)` — by offsetting the bit pattern with that of `√½`,
+/// so no comparison is needed — and evaluates `ln m = 2·atanh(t)`, `t = (m − 1)/(m + 1)`, by its
+/// odd series to `t⁹` (`|t| ≤ 0.172`, truncation below 1e-9).
 #[inline(always)]
 pub fn fast_ln(x: f32) -> f32 {
-    let bits = x.to_bits();
-    let mut e = ((bits >> 23) & 0xff) as i32 - 127;
-    let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
-    // Move m from [1, 2) to [√½, √2) so the series converges fast on both sides of 1.
-    let big = m > std::f32::consts::SQRT_2;
-    m = if big { m * 0.5 } else { m };
-    e += i32::from(big);
+    const SQRT_HALF_BITS: i32 = 0x3f35_04f3;
+    let shifted = x.to_bits() as i32 - SQRT_HALF_BITS;
+    let e = shifted >> 23;
+    let m = f32::from_bits(((shifted & 0x007f_ffff) + SQRT_HALF_BITS) as u32);
     let t = (m - 1.0) / (m + 1.0);
     let t2 = t * t;
-    let series = t * (2.0 + t2 * (2.0 / 3.0 + t2 * (2.0 / 5.0 + t2 * (2.0 / 7.0 + t2 * (2.0 / 9.0)))));
+    let series =
+        t * (2.0 + t2 * (2.0 / 3.0 + t2 * (2.0 / 5.0 + t2 * (2.0 / 7.0 + t2 * (2.0 / 9.0)))));
     e as f32 * std::f32::consts::LN_2 + series
 }
 
-/// `Σ_j x_j ln x_j` over the positive entries of `row` (the `0 · ln 0 = 0` convention).
-pub fn sum_x_ln_x(row: &[f32]) -> f32 {
-    const LANES: usize = 8;
-    let mut acc = [0.0f32; LANES];
+/// Lanes of the accumulators: wide enough for two AVX2 registers, so the sums vectorise.
+const LANES: usize = 16;
+
+/// `(Σ_j x_j, Σ_j x_j ln x_j)` over `row`, with the `0 · ln 0 = 0` convention (subnormal
+/// entries, which contribute below 1e-36, count as zero).
+pub fn sum_and_x_ln_x(row: &[f32]) -> (f32, f32) {
+    let mut sum = [0.0f32; LANES];
+    let mut xlx = [0.0f32; LANES];
     let chunks = row.chunks_exact(LANES);
     let tail = chunks.remainder();
     for chunk in chunks {
-        for (a, &x) in acc.iter_mut().zip(chunk) {
-            *a += x_ln_x(x);
+        for i in 0..LANES {
+            let x = chunk[i];
+            sum[i] += x;
+            xlx[i] += x_ln_x(x);
         }
     }
-    acc.iter().sum::<f32>() + tail.iter().map(|&x| x_ln_x(x)).sum::<f32>()
+    let mut s: f32 = sum.iter().sum();
+    let mut h: f32 = xlx.iter().sum();
+    for &x in tail {
+        s += x;
+        h += x_ln_x(x);
+    }
+    (s, h)
+}
+
+/// `Σ_j x_j ln x_j` over the positive entries of `row`.
+pub fn sum_x_ln_x(row: &[f32]) -> f32 {
+    sum_and_x_ln_x(row).1
 }
 
 #[inline(always)]
 fn x_ln_x(x: f32) -> f32 {
-    // Subnormal and zero inputs contribute (essentially) nothing; keep the select branch-free.
     let positive = x >= f32::MIN_POSITIVE;
-    let safe = if positive { x } else { 1.0 };
-    if positive { x * fast_ln(safe) } else { 0.0 }
+    let v = x * fast_ln(x.max(f32::MIN_POSITIVE));
+    if positive { v } else { 0.0 }
 }
 
 /// Shannon entropy (nats) of a non-negative row after normalising it to sum to one:
@@ -58,11 +73,11 @@ pub fn normalized_entropy(row: &[f32]) -> f32 {
         return 0.0;
     }
     let max = (n as f32).ln();
-    let s: f32 = row.iter().sum();
-    if !(s >= f32::MIN_POSITIVE) {
+    let (s, xlx) = sum_and_x_ln_x(row);
+    if s.is_nan() || s < f32::MIN_POSITIVE {
         return max;
     }
-    let h = fast_ln(s) - sum_x_ln_x(row) / s;
+    let h = fast_ln(s) - xlx / s;
     h.clamp(0.0, max)
 }
 
@@ -72,7 +87,10 @@ mod tests {
 
     fn check(row: &[f32], expected: f32) {
         let h = normalized_entropy(row);
-        assert!((h - expected).abs() < 1e-5, "H({row:?}) = {h}, expected {expected}");
+        assert!(
+            (h - expected).abs() < 1e-5,
+            "H({row:?}) = {h}, expected {expected}"
+        );
     }
 
     #[test]
@@ -93,7 +111,10 @@ mod tests {
         let mut x = 1e-30f32;
         while x < 1e30 {
             let (fast, exact) = (fast_ln(x), x.ln());
-            assert!((fast - exact).abs() <= 1e-6 * exact.abs().max(1.0), "ln({x}): {fast} vs {exact}");
+            assert!(
+                (fast - exact).abs() <= 1e-6 * exact.abs().max(1.0),
+                "ln({x}): {fast} vs {exact}"
+            );
             x *= 1.37;
         }
     }

@@ -34,7 +34,9 @@ pub enum TypesError {
         right: usize,
     },
     /// An attention block whose values are not finite and non-negative.
-    #[error("attention value {value} at [head {head}, text {text}, vision {vision}] is not a finite non-negative number")]
+    #[error(
+        "attention value {value} at [head {head}, text {text}, vision {vision}] is not a finite non-negative number"
+    )]
     AttentionValue {
         /// Head index.
         head: usize,

@@ -15,24 +15,39 @@ pub struct VisualGrid {
 impl Default for VisualGrid {
     /// 16×16 patches of 14 px on one camera: OpenVLA's 224×224 input (VLA-Cache's code).
     fn default() -> Self {
-        VisualGrid { rows: 16, cols: 16, patch: 14, cameras: 1 }
+        VisualGrid {
+            rows: 16,
+            cols: 16,
+            patch: 14,
+            cameras: 1,
+        }
     }
 }
 
 impl VisualGrid {
     /// A grid; every dimension must be positive.
     pub fn new(rows: usize, cols: usize, patch: usize, cameras: usize) -> Result<Self, TypesError> {
-        for (field, value) in [("rows", rows), ("cols", cols), ("patch", patch), ("cameras", cameras)] {
+        for (field, value) in [
+            ("rows", rows),
+            ("cols", cols),
+            ("patch", patch),
+            ("cameras", cameras),
+        ] {
             if value == 0 {
                 return Err(TypesError::Grid { field, value });
             }
         }
-        Ok(VisualGrid { rows, cols, patch, cameras })
+        Ok(VisualGrid {
+            rows,
+            cols,
+            patch,
+            cameras,
+        })
     }
 
     /// The grid that covers a `height × width` frame with `patch`-pixel squares, if it divides.
     pub fn for_image(height: usize, width: usize, patch: usize, cameras: usize) -> Option<Self> {
-        if patch == 0 || height % patch != 0 || width % patch != 0 {
+        if patch == 0 || !height.is_multiple_of(patch) || !width.is_multiple_of(patch) {
             return None;
         }
         VisualGrid::new(height / patch, width / patch, patch, cameras).ok()
@@ -93,12 +108,18 @@ mod tests {
     #[test]
     fn default_is_openvla() {
         let g = VisualGrid::default();
-        assert_eq!((g.num_tokens(), g.image_size(), g.patch_values()), (256, (224, 224), 588));
+        assert_eq!(
+            (g.num_tokens(), g.image_size(), g.patch_values()),
+            (256, (224, 224), 588)
+        );
     }
 
     #[test]
     fn for_image_requires_divisibility() {
-        assert_eq!(VisualGrid::for_image(224, 224, 14, 2).map(|g| g.num_tokens()), Some(512));
+        assert_eq!(
+            VisualGrid::for_image(224, 224, 14, 2).map(|g| g.num_tokens()),
+            Some(512)
+        );
         assert_eq!(VisualGrid::for_image(225, 224, 14, 1), None);
         assert_eq!(VisualGrid::for_image(224, 224, 0, 1), None);
     }
@@ -114,7 +135,16 @@ mod tests {
 
     #[test]
     fn zero_dimensions_are_errors() {
-        assert!(matches!(VisualGrid::new(0, 1, 1, 1), Err(TypesError::Grid { field: "rows", .. })));
-        assert!(matches!(VisualGrid::new(1, 1, 1, 0), Err(TypesError::Grid { field: "cameras", .. })));
+        assert!(matches!(
+            VisualGrid::new(0, 1, 1, 1),
+            Err(TypesError::Grid { field: "rows", .. })
+        ));
+        assert!(matches!(
+            VisualGrid::new(1, 1, 1, 0),
+            Err(TypesError::Grid {
+                field: "cameras",
+                ..
+            })
+        ));
     }
 }

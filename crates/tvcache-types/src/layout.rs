@@ -71,7 +71,13 @@ mod tests {
 
     #[test]
     fn ranges_tile_the_sequence() {
-        let l = TokenLayout { bos: 1, visual: 4, text: 3, proprio: 1, action: 2 };
+        let l = TokenLayout {
+            bos: 1,
+            visual: 4,
+            text: 3,
+            proprio: 1,
+            action: 2,
+        };
         assert_eq!(l.len(), 11);
         assert_eq!(l.bos_range(), 0..1);
         assert_eq!(l.visual_range(), 1..5);

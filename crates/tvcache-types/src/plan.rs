@@ -30,7 +30,11 @@ pub struct Plan {
 impl Plan {
     /// Every token computed at every layer (full-token inference).
     pub fn compute_all(layers: usize, visual_tokens: usize) -> Self {
-        Plan { layers, reuse_from: vec![layers; visual_tokens], drop_from: vec![layers; visual_tokens] }
+        Plan {
+            layers,
+            reuse_from: vec![layers; visual_tokens],
+            drop_from: vec![layers; visual_tokens],
+        }
     }
 
     /// Number of layers `N_L`.
@@ -61,12 +65,18 @@ impl Plan {
     /// `layer == layers()` cancels the reuse.
     pub fn delay_reuse(&mut self, token: usize, layer: usize) -> Result<(), TypesError> {
         if layer > self.layers {
-            return Err(TypesError::Layer { layer, layers: self.layers });
+            return Err(TypesError::Layer {
+                layer,
+                layers: self.layers,
+            });
         }
-        let current = self.reuse_from.get_mut(token).ok_or(TypesError::TokenIndex {
-            index: token,
-            universe: self.drop_from.len(),
-        })?;
+        let current = self
+            .reuse_from
+            .get_mut(token)
+            .ok_or(TypesError::TokenIndex {
+                index: token,
+                universe: self.drop_from.len(),
+            })?;
         *current = (*current).max(layer);
         Ok(())
     }
@@ -113,7 +123,8 @@ impl Plan {
     /// Whether any token's fate at `layer` differs from its fate at `layer - 1`
     /// (always true at layer 0): the layers where the model must re-gather its rows.
     pub fn changes_at(&self, layer: usize) -> bool {
-        layer == 0 || (0..self.visual_tokens()).any(|j| self.fate(layer, j) != self.fate(layer - 1, j))
+        layer == 0
+            || (0..self.visual_tokens()).any(|j| self.fate(layer, j) != self.fate(layer - 1, j))
     }
 
     /// The measured mean fraction of visual tokens computed per layer (1 for full inference).
@@ -122,16 +133,24 @@ impl Plan {
         if n == 0 || self.layers == 0 {
             return 1.0;
         }
-        let computed: usize = (0..self.layers).map(|l| self.counts(l)[Fate::Compute as usize]).sum();
+        let computed: usize = (0..self.layers)
+            .map(|l| self.counts(l)[Fate::Compute as usize])
+            .sum();
         computed as f64 / (n * self.layers) as f64
     }
 
     fn check(&self, token: usize, layer: usize) -> Result<(), TypesError> {
         if token >= self.reuse_from.len() {
-            return Err(TypesError::TokenIndex { index: token, universe: self.reuse_from.len() });
+            return Err(TypesError::TokenIndex {
+                index: token,
+                universe: self.reuse_from.len(),
+            });
         }
         if layer >= self.layers {
-            return Err(TypesError::Layer { layer, layers: self.layers });
+            return Err(TypesError::Layer {
+                layer,
+                layers: self.layers,
+            });
         }
         Ok(())
     }
@@ -148,7 +167,9 @@ mod tests {
         p.set_drop_from(1, 2).unwrap();
         p.set_reuse_from(2, 3).unwrap();
         p.set_drop_from(2, 1).unwrap();
-        let fates: Vec<Vec<Fate>> = (0..4).map(|l| (0..3).map(|j| p.fate(l, j)).collect()).collect();
+        let fates: Vec<Vec<Fate>> = (0..4)
+            .map(|l| (0..3).map(|j| p.fate(l, j)).collect())
+            .collect();
         use Fate::*;
         assert_eq!(
             fates,
@@ -184,8 +205,20 @@ mod tests {
     #[test]
     fn out_of_range_is_typed() {
         let mut p = Plan::compute_all(2, 2);
-        assert_eq!(p.set_reuse_from(2, 0), Err(TypesError::TokenIndex { index: 2, universe: 2 }));
-        assert_eq!(p.set_drop_from(0, 2), Err(TypesError::Layer { layer: 2, layers: 2 }));
+        assert_eq!(
+            p.set_reuse_from(2, 0),
+            Err(TypesError::TokenIndex {
+                index: 2,
+                universe: 2
+            })
+        );
+        assert_eq!(
+            p.set_drop_from(0, 2),
+            Err(TypesError::Layer {
+                layer: 2,
+                layers: 2
+            })
+        );
     }
 
     #[test]

@@ -10,16 +10,25 @@ pub struct TokenSet {
 impl TokenSet {
     /// The empty set over `universe` tokens.
     pub fn empty(universe: usize) -> Self {
-        TokenSet { universe, indices: Vec::new() }
+        TokenSet {
+            universe,
+            indices: Vec::new(),
+        }
     }
 
     /// Every token of the universe.
     pub fn full(universe: usize) -> Self {
-        TokenSet { universe, indices: (0..universe).collect() }
+        TokenSet {
+            universe,
+            indices: (0..universe).collect(),
+        }
     }
 
     /// Builds a set from indices in any order; duplicates collapse, out-of-range is an error.
-    pub fn from_indices(universe: usize, indices: impl IntoIterator<Item = usize>) -> Result<Self, TypesError> {
+    pub fn from_indices(
+        universe: usize,
+        indices: impl IntoIterator<Item = usize>,
+    ) -> Result<Self, TypesError> {
         let mut indices: Vec<usize> = indices.into_iter().collect();
         if let Some(&index) = indices.iter().find(|&&i| i >= universe) {
             return Err(TypesError::TokenIndex { index, universe });
@@ -62,28 +71,50 @@ impl TokenSet {
     /// `self \ other`.
     pub fn difference(&self, other: &TokenSet) -> Result<TokenSet, TypesError> {
         self.same_universe(other)?;
-        let indices = self.indices.iter().copied().filter(|&i| !other.contains(i)).collect();
-        Ok(TokenSet { universe: self.universe, indices })
+        let indices = self
+            .indices
+            .iter()
+            .copied()
+            .filter(|&i| !other.contains(i))
+            .collect();
+        Ok(TokenSet {
+            universe: self.universe,
+            indices,
+        })
     }
 
     /// `self ∩ other`.
     pub fn intersection(&self, other: &TokenSet) -> Result<TokenSet, TypesError> {
         self.same_universe(other)?;
-        let indices = self.indices.iter().copied().filter(|&i| other.contains(i)).collect();
-        Ok(TokenSet { universe: self.universe, indices })
+        let indices = self
+            .indices
+            .iter()
+            .copied()
+            .filter(|&i| other.contains(i))
+            .collect();
+        Ok(TokenSet {
+            universe: self.universe,
+            indices,
+        })
     }
 
     /// The universe minus this set.
     pub fn complement(&self) -> TokenSet {
         let indices = (0..self.universe).filter(|&i| !self.contains(i)).collect();
-        TokenSet { universe: self.universe, indices }
+        TokenSet {
+            universe: self.universe,
+            indices,
+        }
     }
 
     fn same_universe(&self, other: &TokenSet) -> Result<(), TypesError> {
         if self.universe == other.universe {
             Ok(())
         } else {
-            Err(TypesError::Universe { left: self.universe, right: other.universe })
+            Err(TypesError::Universe {
+                left: self.universe,
+                right: other.universe,
+            })
         }
     }
 }
@@ -114,7 +145,10 @@ mod tests {
     fn errors_are_typed() {
         assert_eq!(
             TokenSet::from_indices(4, [4]),
-            Err(TypesError::TokenIndex { index: 4, universe: 4 })
+            Err(TypesError::TokenIndex {
+                index: 4,
+                universe: 4
+            })
         );
         assert_eq!(
             set(4, &[1]).difference(&set(5, &[1])),

@@ -1,0 +1,62 @@
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+/// Everything that can go wrong while configuring, loading or running the model.
+#[derive(Debug, Error)]
+pub enum ModelError {
+    /// A configuration field with an unusable value.
+    #[error("{file}: field `{field}` has invalid value {value}: {reason}")]
+    Config {
+        /// The file (or `<memory>`) the configuration came from.
+        file: String,
+        /// The offending field.
+        field: &'static str,
+        /// The value as written.
+        value: String,
+        /// Why it cannot be used.
+        reason: &'static str,
+    },
+    /// A file that could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A JSON file that does not parse into the expected structure.
+    #[error("{}: {source}", path.display())]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+    /// A checkpoint tensor that is missing, of the wrong shape or of an unsupported dtype.
+    #[error("{}: tensor `{name}`: {reason}", path.display())]
+    Tensor {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// The tensor name.
+        name: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// An input whose shape does not match the model or the plan.
+    #[error("input `{what}` has {got}, expected {expected}")]
+    Shape {
+        /// Which input.
+        what: &'static str,
+        /// What was given.
+        got: String,
+        /// What was expected.
+        expected: String,
+    },
+    /// A plan or cache that does not fit the model.
+    #[error(transparent)]
+    Cache(#[from] tvcache_cache::CacheError),
+    /// A plan edit out of range.
+    #[error(transparent)]
+    Plan(#[from] tvcache_types::TypesError),
+}

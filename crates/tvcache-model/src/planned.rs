@@ -1,0 +1,446 @@
+//! The plan-driven forward: the reference implementation of token caching.
+//!
+//! At each layer the plan splits the visual tokens into *compute* (projected, attended as
+//! queries, through the MLP; their fresh K/V overwrite the cache), *reuse* (skipped entirely:
+//! no projection, no query row, no MLP; their K/V at this layer are read from the cache) and
+//! *drop* (neither query nor key). Original positions are kept for RoPE and the mask. The hidden
+//! state carries only the computed rows, so every matmul shrinks with the number of computed
+//! tokens; the rows are re-gathered only at layers where some token's fate changes.
+
+use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
+use ndarray::{Array2, Array3};
+use tvcache_cache::{CacheLayout, CacheStore, EnforceReport};
+use tvcache_types::{Fate, Plan, TokenLayout};
+
+use crate::ModelError;
+use crate::flops::{FlopCount, convention_layer_flops};
+use crate::llama::{Attention, Llama, attention_mask, index_tensor};
+
+/// Per-layer key/value tensors of every visual token, `[1, N_KV, L_v, hd]` each, post-RoPE.
+#[derive(Debug, Clone)]
+pub struct KvStorage {
+    keys: Vec<Tensor<4>>,
+    values: Vec<Tensor<4>>,
+}
+
+/// The cache a planned forward reads and writes: bookkeeping from `tvcache-cache`, tensors here.
+pub type KvCache = CacheStore<KvStorage>;
+
+/// Which slices of a layer's attention a [`Probe`] wants.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CaptureRequest {
+    /// Text→vision block per head, `[N_H, L_t, L_v]`.
+    pub per_head: bool,
+    /// Text→vision block averaged over heads, `[L_t, L_v]`.
+    pub head_mean: bool,
+    /// Action-query→vision rows averaged over heads, `[L_a, L_v]`.
+    pub action_mean: bool,
+}
+
+impl CaptureRequest {
+    /// Nothing: the forward pays nothing for capture.
+    pub const NONE: CaptureRequest = CaptureRequest {
+        per_head: false,
+        head_mean: false,
+        action_mean: false,
+    };
+
+    fn any(&self) -> bool {
+        self.per_head || self.head_mean || self.action_mean
+    }
+}
+
+/// Attention captured at one layer; columns are all `L_v` visual tokens (dropped ones are 0).
+#[derive(Debug, Clone, Default)]
+pub struct LayerAttention {
+    /// `[N_H, L_t, L_v]` if requested.
+    pub per_head: Option<Array3<f32>>,
+    /// `[L_t, L_v]` if requested.
+    pub head_mean: Option<Array2<f32>>,
+    /// `[L_a, L_v]` if requested.
+    pub action_mean: Option<Array2<f32>>,
+}
+
+/// Observes the forward layer by layer: says what to capture, receives it, and may drop visual
+/// tokens for the deeper layers (what FastV and SparseVLM decide inside the forward).
+pub trait Probe {
+    /// What to capture at `layer`.
+    fn request(&self, layer: usize) -> CaptureRequest;
+    /// Called after `layer` with what was captured; may call `plan.set_drop_from(j, l)` for
+    /// `l > layer`. Reuse cannot be added here (the cache was checked before the pass).
+    fn after_layer(
+        &mut self,
+        layer: usize,
+        attention: LayerAttention,
+        plan: &mut Plan,
+    ) -> Result<(), ModelError>;
+}
+
+/// A probe that captures nothing and changes nothing.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoProbe;
+
+impl Probe for NoProbe {
+    fn request(&self, _layer: usize) -> CaptureRequest {
+        CaptureRequest::NONE
+    }
+    fn after_layer(&mut self, _: usize, _: LayerAttention, _: &mut Plan) -> Result<(), ModelError> {
+        Ok(())
+    }
+}
+
+/// What a planned forward returns.
+#[derive(Debug, Clone)]
+pub struct PlannedOutput {
+    /// Final-norm hidden states of the tokens computed at the last layer, in position order.
+    ///
+    /// Shape `[n_out, d]`.
+    pub hidden: Tensor<2>,
+    /// Sequence positions of the rows of `hidden`.
+    pub positions: Vec<usize>,
+    /// FLOPs executed.
+    pub flops: FlopCount,
+    /// How many reuses the cache refused (missing or stale entries) before the pass.
+    pub enforced: EnforceReport,
+}
+
+/// The rows the hidden state carries at one layer, and everything derived from them.
+struct Rows {
+    /// Visual tokens computed at this layer, ascending.
+    computed: Vec<usize>,
+    /// Visual tokens present as keys (computed or reused), ascending.
+    keyed: Vec<usize>,
+    cos: Tensor<4>,
+    sin: Tensor<4>,
+    mask: Tensor<2>,
+    computed_index: Option<Tensor<1, Int>>,
+    keyed_index: Option<Tensor<1, Int>>,
+}
+
+impl Llama {
+    /// A cache sized for this backbone and `visual_tokens`, all entries invalid.
+    pub fn new_cache(
+        &self,
+        visual_tokens: usize,
+        max_age: Option<u64>,
+        device: &Device,
+    ) -> Result<KvCache, ModelError> {
+        let cfg = self.config();
+        let layout = CacheLayout {
+            layers: cfg.layers,
+            kv_heads: cfg.kv_heads,
+            head_dim: cfg.head_dim,
+            visual_tokens,
+            bytes_per_value: 4,
+        };
+        let zeros = || Tensor::<4>::zeros([1, cfg.kv_heads, visual_tokens, cfg.head_dim], device);
+        let storage = KvStorage {
+            keys: (0..cfg.layers).map(|_| zeros()).collect(),
+            values: (0..cfg.layers).map(|_| zeros()).collect(),
+        };
+        Ok(CacheStore::new(layout, storage, max_age)?)
+    }
+
+    /// Runs one step under `plan`, reading and writing `cache`.
+    ///
+    /// The cache first refuses reuses it cannot serve (first step of an episode, entries never
+    /// computed at a layer, entries older than the cache's maximum age); `plan` is updated to
+    /// what was actually executed, including drops a `probe` added.
+    ///
+    /// # Shapes
+    /// - embeds: `[L, d]` in `layout` order (rows of visual tokens reused from layer 0 are
+    ///   never read)
+    /// - output hidden: `[n_out, d]`, the tokens computed at the last layer
+    pub fn forward_planned(
+        &self,
+        embeds: Tensor<2>,
+        layout: &TokenLayout,
+        plan: &mut Plan,
+        cache: &mut KvCache,
+        probe: &mut dyn Probe,
+    ) -> Result<PlannedOutput, ModelError> {
+        let cfg = *self.config();
+        let device = embeds.device();
+        let [seq, d] = embeds.dims();
+        if seq != layout.len() || d != cfg.hidden {
+            return Err(ModelError::Shape {
+                what: "embeds",
+                got: format!("[{seq}, {d}]"),
+                expected: format!("[{}, {}]", layout.len(), cfg.hidden),
+            });
+        }
+        if plan.layers() != cfg.layers || plan.visual_tokens() != layout.visual {
+            return Err(ModelError::Shape {
+                what: "plan",
+                got: format!(
+                    "{} layers × {} visual tokens",
+                    plan.layers(),
+                    plan.visual_tokens()
+                ),
+                expected: format!("{} layers × {} visual tokens", cfg.layers, layout.visual),
+            });
+        }
+        if seq > cfg.max_positions {
+            return Err(ModelError::Shape {
+                what: "sequence",
+                got: format!("{seq} tokens"),
+                expected: format!("at most max_position_embeddings = {}", cfg.max_positions),
+            });
+        }
+        cache.begin_step();
+        let enforced = cache.enforce(plan)?;
+
+        let tail = layout.text + layout.proprio + layout.action;
+        let tail_start = layout.text_range().start;
+        let mut flops = FlopCount::new(cfg.layers);
+        let mut rows: Option<Rows> = None;
+        let mut h: Tensor<3> = embeds.unsqueeze();
+
+        for (l, layer) in self.layers.iter().enumerate() {
+            if plan.changes_at(l) {
+                let next = self.rows_at(plan, l, layout, &device);
+                // Keep the BOS rows, the still-computed visual rows, and the tail.
+                let previous: Vec<usize> = match &rows {
+                    Some(r) => r
+                        .computed
+                        .iter()
+                        .map(|&j| layout.visual_position(j))
+                        .collect(),
+                    None => layout.visual_range().collect(),
+                };
+                let keep = gather_rows(&previous, &next.computed, layout, rows.is_none(), tail);
+                if let Some(keep) = keep {
+                    h = h.select(1, index_tensor(&keep, &device));
+                }
+                rows = Some(next);
+            }
+            let r = rows.as_ref().expect("rows are set at layer 0");
+            let (n_c, n_keyed) = (r.computed.len(), r.keyed.len());
+            let n_q = layout.bos + n_c + tail;
+            let n_k = layout.bos + n_keyed + tail;
+
+            let x = layer.input_layernorm.forward(h.clone());
+            let (q, k, v) = layer.self_attn.qkv(x, &cfg, &r.cos, &r.sin);
+            let qd = cfg.heads * cfg.head_dim;
+            let kvd = cfg.kv_heads * cfg.head_dim;
+            flops.matmul(Some(l), 1, n_q, d, qd);
+            flops.matmul(Some(l), 2, n_q, d, kvd);
+
+            // Fresh visual K/V overwrite the cache; the keys are BOS, every keyed visual token
+            // from the cache, and the tail.
+            let storage = cache.storage_mut();
+            let (keys, values) = {
+                let k_vis = k.clone().narrow(2, layout.bos, n_c);
+                let v_vis = v.clone().narrow(2, layout.bos, n_c);
+                update_slot(
+                    &mut storage.keys[l],
+                    k_vis,
+                    r.computed_index.as_ref(),
+                    layout.visual,
+                );
+                update_slot(
+                    &mut storage.values[l],
+                    v_vis,
+                    r.computed_index.as_ref(),
+                    layout.visual,
+                );
+                let read = |slot: &Tensor<4>| match &r.keyed_index {
+                    Some(idx) => slot.clone().select(2, idx.clone()),
+                    None => slot.clone(),
+                };
+                let assemble = |fresh: Tensor<4>, cached: Tensor<4>| {
+                    Tensor::cat(
+                        vec![
+                            fresh.clone().narrow(2, 0, layout.bos),
+                            cached,
+                            fresh.narrow(2, layout.bos + n_c, tail),
+                        ],
+                        2,
+                    )
+                };
+                (
+                    assemble(k, read(&storage.keys[l])),
+                    assemble(v, read(&storage.values[l])),
+                )
+            };
+
+            let (attn, probs) = Attention::attend(q, keys, values, r.mask.clone(), &cfg);
+            flops.matmul(Some(l), 2 * cfg.heads, n_q, cfg.head_dim, n_k);
+            h = h + layer.self_attn.o_proj.forward(attn);
+            flops.matmul(Some(l), 1, n_q, qd, d);
+            let x = layer.post_attention_layernorm.forward(h.clone());
+            h = h + layer.mlp.forward(x);
+            flops.matmul(Some(l), 3, n_q, d, cfg.intermediate);
+            flops.convention[l] = convention_layer_flops(n_q, d, cfg.intermediate);
+            flops.queries[l] = n_q;
+            flops.keys[l] = n_k;
+
+            let request = probe.request(l);
+            if request.any() {
+                let captured = capture(probs, request, layout, &r.keyed, n_c);
+                probe.after_layer(l, captured, plan)?;
+            }
+        }
+        cache.record(plan)?;
+
+        let r = rows.expect("a model has at least one layer");
+        let mut positions: Vec<usize> = layout.bos_range().collect();
+        positions.extend(r.computed.iter().map(|&j| layout.visual_position(j)));
+        positions.extend(tail_start..layout.len());
+        let hidden: Tensor<2> = self.norm.forward(h).squeeze_dim(0);
+        Ok(PlannedOutput {
+            hidden,
+            positions,
+            flops,
+            enforced,
+        })
+    }
+
+    /// Everything that depends on which tokens are computed and keyed at layer `l`.
+    fn rows_at(&self, plan: &Plan, l: usize, layout: &TokenLayout, device: &Device) -> Rows {
+        let n = layout.visual;
+        let mut computed = Vec::with_capacity(n);
+        let mut keyed = Vec::with_capacity(n);
+        for j in 0..n {
+            match plan.fate(l, j) {
+                Fate::Compute => {
+                    computed.push(j);
+                    keyed.push(j);
+                }
+                Fate::Reuse => keyed.push(j),
+                Fate::Drop => {}
+            }
+        }
+        let bos: Vec<usize> = layout.bos_range().collect();
+        let tail: Vec<usize> = (layout.text_range().start..layout.len()).collect();
+        let with = |visual: &[usize]| -> Vec<usize> {
+            let mut p = bos.clone();
+            p.extend(visual.iter().map(|&j| layout.visual_position(j)));
+            p.extend(&tail);
+            p
+        };
+        let (q_pos, k_pos) = (with(&computed), with(&keyed));
+        let (cos, sin) = self.rope().tables(&index_tensor(&q_pos, device));
+        let mask = attention_mask(&q_pos, &k_pos, layout.action_range().start);
+        let mask = Tensor::from_data(TensorData::new(mask, [q_pos.len(), k_pos.len()]), device);
+        let computed_index = (computed.len() < n).then(|| index_tensor(&computed, device));
+        let keyed_index = (keyed.len() < n).then(|| index_tensor(&keyed, device));
+        Rows {
+            computed,
+            keyed,
+            cos,
+            sin,
+            mask,
+            computed_index,
+            keyed_index,
+        }
+    }
+}
+
+/// Row indices of the current hidden state to keep when the computed visual set shrinks from
+/// `previous` (sequence positions) to `next` (visual indices); `None` when nothing changes.
+/// At the first layer the hidden state holds the whole sequence.
+fn gather_rows(
+    previous: &[usize],
+    next: &[usize],
+    layout: &TokenLayout,
+    first: bool,
+    tail: usize,
+) -> Option<Vec<usize>> {
+    let bos = layout.bos;
+    if first {
+        if next.len() == layout.visual {
+            return None;
+        }
+        let mut keep: Vec<usize> = (0..bos).collect();
+        keep.extend(next.iter().map(|&j| layout.visual_position(j)));
+        keep.extend(layout.text_range().start..layout.len());
+        return Some(keep);
+    }
+    if previous.len() == next.len() {
+        return None;
+    }
+    let mut keep: Vec<usize> = (0..bos).collect();
+    let mut cursor = 0;
+    for &j in next {
+        let pos = layout.visual_position(j);
+        while previous[cursor] != pos {
+            cursor += 1;
+        }
+        keep.push(bos + cursor);
+    }
+    let start = bos + previous.len();
+    keep.extend(start..start + tail);
+    Some(keep)
+}
+
+/// Writes the fresh `[1, N_KV, n_c, hd]` visual K or V into the cache slot.
+fn update_slot(
+    slot: &mut Tensor<4>,
+    fresh: Tensor<4>,
+    index: Option<&Tensor<1, Int>>,
+    visual: usize,
+) {
+    let n_c = fresh.dims()[2];
+    if n_c == 0 {
+        return;
+    }
+    *slot = match index {
+        None if n_c == visual => fresh,
+        Some(idx) => slot
+            .clone()
+            .select_assign(2, idx.clone(), fresh, IndexingUpdateOp::Assign),
+        None => unreachable!("a partial update always carries its index"),
+    };
+}
+
+/// Copies the requested attention slices to the host, spreading keyed columns over `L_v`.
+fn capture(
+    probs: Tensor<4>,
+    request: CaptureRequest,
+    layout: &TokenLayout,
+    keyed: &[usize],
+    n_c: usize,
+) -> LayerAttention {
+    let [_, heads, _, _] = probs.dims();
+    let n_keyed = keyed.len();
+    let text_row = layout.bos + n_c;
+    let action_row = text_row + layout.text + layout.proprio;
+    // [1, N_H, n_q, n_k] → the visual key columns [1, N_H, n_q, n_keyed]
+    let vis = probs.narrow(3, layout.bos, n_keyed);
+    let text = || vis.clone().narrow(2, text_row, layout.text);
+    let spread = |data: Vec<f32>, rows: usize| -> Array2<f32> {
+        let mut out = Array2::<f32>::zeros((rows, layout.visual));
+        for r in 0..rows {
+            for (c, &j) in keyed.iter().enumerate() {
+                out[[r, j]] = data[r * n_keyed + c];
+            }
+        }
+        out
+    };
+    let mut captured = LayerAttention::default();
+    if request.per_head {
+        let data = host(text());
+        let mut out = Array3::<f32>::zeros((heads, layout.text, layout.visual));
+        for n in 0..heads {
+            let block = spread(
+                data[n * layout.text * n_keyed..(n + 1) * layout.text * n_keyed].to_vec(),
+                layout.text,
+            );
+            out.index_axis_mut(ndarray::Axis(0), n).assign(&block);
+        }
+        captured.per_head = Some(out);
+    }
+    if request.head_mean {
+        captured.head_mean = Some(spread(host(text().mean_dim(1)), layout.text));
+    }
+    if request.action_mean {
+        let rows = vis.narrow(2, action_row, layout.action).mean_dim(1);
+        captured.action_mean = Some(spread(host(rows), layout.action));
+    }
+    captured
+}
+
+fn host(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap_or_default()
+}

@@ -1,0 +1,512 @@
+//! The VLA around the backbone, shaped like OpenVLA-OFT but small.
+//!
+//! Sequence: `[BOS] [visual: one 14×14×3 patch per token, every camera] [prompt words]
+//! [proprio] [action queries]`. Visual tokens are a linear patch embedding of raw pixels plus a
+//! learned position per grid cell (one grid per camera); prompt words are embedded from the
+//! word vocabulary; the action queries are learned vectors decoded in parallel — they attend to
+//! everything and to each other — and a linear head turns each into one step of the action
+//! chunk (OFT instead spends one query per action dimension; one per step keeps the sequence
+//! short, see `docs/method.md`).
+
+use std::path::Path;
+
+use burn::module::{Module, Param};
+use burn::nn::{Embedding, Linear};
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+use tvcache_types::{Plan, TokenLayout, VisualGrid};
+
+use crate::ModelError;
+use crate::config::LlamaConfig;
+use crate::flops::FlopCount;
+use crate::init::Init;
+use crate::llama::{Llama, linear_from};
+use crate::planned::{KvCache, PlannedOutput, Probe};
+use crate::tokenizer::Tokenizer;
+use crate::weights::{
+    NamedTensor, TensorFile, llama_tensors, load_llama_tensors, read_hf_config, write_safetensors,
+};
+
+/// `vla.json`: the wrapper's configuration as stored next to the weights.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct VlaFile {
+    /// Patch rows per camera.
+    pub grid_rows: usize,
+    /// Patch columns per camera.
+    pub grid_cols: usize,
+    /// Patch side in pixels (14 in OpenVLA).
+    pub patch: usize,
+    /// Cameras per step.
+    pub cameras: usize,
+    /// Action dimensions `A`.
+    pub action_dim: usize,
+    /// Steps per predicted chunk (= action queries).
+    pub chunk: usize,
+    /// Proprioception values per step (0: no proprio token).
+    #[serde(default)]
+    pub proprio_dim: usize,
+    /// Per-dimension bounds that map normalised actions in `[-1, 1]` back to robot units.
+    #[serde(default)]
+    pub action_low: Option<Vec<f32>>,
+    /// See `action_low`.
+    #[serde(default)]
+    pub action_high: Option<Vec<f32>>,
+}
+
+/// The validated wrapper configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VlaConfig {
+    /// The visual grid.
+    pub grid: VisualGrid,
+    /// Action dimensions.
+    pub action_dim: usize,
+    /// Action queries / chunk length.
+    pub chunk: usize,
+    /// Proprio width (0 = none).
+    pub proprio_dim: usize,
+    /// Un-normalisation bounds, if trained.
+    pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl VlaConfig {
+    /// Validates `vla.json`; `file` names it in errors.
+    pub fn from_file(f: &VlaFile, file: &str) -> Result<Self, ModelError> {
+        let bad = |field: &'static str, value: String, reason: &'static str| ModelError::Config {
+            file: file.to_owned(),
+            field,
+            value,
+            reason,
+        };
+        let grid = VisualGrid::new(f.grid_rows, f.grid_cols, f.patch, f.cameras).map_err(|e| {
+            bad(
+                "grid",
+                e.to_string(),
+                "every grid dimension must be positive",
+            )
+        })?;
+        if f.action_dim == 0 {
+            return Err(bad("action_dim", "0".into(), "must be positive"));
+        }
+        if f.chunk == 0 {
+            return Err(bad("chunk", "0".into(), "must be positive"));
+        }
+        let action_bounds = match (&f.action_low, &f.action_high) {
+            (None, None) => None,
+            (Some(lo), Some(hi)) if lo.len() == f.action_dim && hi.len() == f.action_dim => {
+                if lo
+                    .iter()
+                    .zip(hi)
+                    .any(|(l, h)| !(l.is_finite() && h.is_finite() && h >= l))
+                {
+                    return Err(bad(
+                        "action_high",
+                        format!("{hi:?}"),
+                        "bounds must be finite with high ≥ low",
+                    ));
+                }
+                Some((lo.clone(), hi.clone()))
+            }
+            _ => {
+                return Err(bad(
+                    "action_low",
+                    format!("{:?}", f.action_low),
+                    "action_low and action_high need action_dim values each",
+                ));
+            }
+        };
+        Ok(VlaConfig {
+            grid,
+            action_dim: f.action_dim,
+            chunk: f.chunk,
+            proprio_dim: f.proprio_dim,
+            action_bounds,
+        })
+    }
+
+    /// The file form.
+    pub fn to_file(&self) -> VlaFile {
+        VlaFile {
+            grid_rows: self.grid.rows(),
+            grid_cols: self.grid.cols(),
+            patch: self.grid.patch(),
+            cameras: self.grid.cameras(),
+            action_dim: self.action_dim,
+            chunk: self.chunk,
+            proprio_dim: self.proprio_dim,
+            action_low: self.action_bounds.as_ref().map(|b| b.0.clone()),
+            action_high: self.action_bounds.as_ref().map(|b| b.1.clone()),
+        }
+    }
+}
+
+/// The VLA policy.
+#[derive(Module, Debug)]
+pub struct Vla {
+    /// LLaMA backbone.
+    pub backbone: Llama,
+    /// `[patch²·3, d]` raw-patch embedding.
+    pub patch_embed: Linear,
+    /// `[L_v, d]` learned position of every grid cell of every camera.
+    pub visual_pos: Param<Tensor<2>>,
+    /// Prompt-word embedding.
+    pub word_embed: Embedding,
+    /// `[1, d]` BOS vector.
+    pub bos: Param<Tensor<2>>,
+    /// Proprio projection, if the policy takes proprio.
+    pub proprio_proj: Option<Linear>,
+    /// `[chunk, d]` learned action queries.
+    pub action_queries: Param<Tensor<2>>,
+    /// `[d, A]` action head.
+    pub action_head: Linear,
+    #[module(skip)]
+    config: VlaConfig,
+    #[module(skip)]
+    tokenizer: Tokenizer,
+}
+
+/// One control step's observation.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// One HWC RGB8 buffer per camera, each `image_size()` of the grid.
+    pub frames: &'a [&'a [u8]],
+    /// Prompt ids (from [`Vla::encode`]).
+    pub prompt: &'a [usize],
+    /// Proprio values (`proprio_dim` of them), if the policy takes proprio.
+    pub proprio: Option<&'a [f32]>,
+}
+
+/// What one step returns.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    /// Predicted chunk `[chunk][A]` in robot units (normalised when the model has no bounds).
+    pub actions: Vec<Vec<f32>>,
+    /// FLOPs executed, including the patch embedding and head.
+    pub flops: FlopCount,
+    /// The planned pass's report.
+    pub planned: PlannedOutput,
+}
+
+impl Vla {
+    /// A randomly initialised policy (deterministic in `seed`).
+    pub fn random(
+        backbone: LlamaConfig,
+        config: VlaConfig,
+        tokenizer: Tokenizer,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let mut init = Init::new(seed);
+        let d = backbone.hidden;
+        let llama = Llama::random(backbone, &mut init, device);
+        let emb_std = 1.0;
+        Vla {
+            backbone: llama,
+            patch_embed: init.linear(config.grid.patch_values(), d, true, device),
+            visual_pos: Param::from_tensor(init.matrix(config.grid.num_tokens(), d, 0.5, device)),
+            word_embed: Embedding {
+                weight: Param::from_tensor(init.matrix(tokenizer.len(), d, emb_std, device)),
+            },
+            bos: Param::from_tensor(init.matrix(1, d, emb_std, device)),
+            proprio_proj: (config.proprio_dim > 0)
+                .then(|| init.linear(config.proprio_dim, d, true, device)),
+            action_queries: Param::from_tensor(init.matrix(config.chunk, d, emb_std, device)),
+            action_head: init.linear(d, config.action_dim, true, device),
+            config,
+            tokenizer,
+        }
+    }
+
+    /// The wrapper configuration.
+    pub fn config(&self) -> &VlaConfig {
+        &self.config
+    }
+
+    /// The tokenizer.
+    pub fn tokenizer(&self) -> &Tokenizer {
+        &self.tokenizer
+    }
+
+    /// Prompt ids for an instruction.
+    pub fn encode(&self, instruction: &str) -> Vec<usize> {
+        self.tokenizer.encode_instruction(instruction)
+    }
+
+    /// The token layout of a step whose prompt has `text` ids.
+    pub fn layout(&self, text: usize) -> TokenLayout {
+        TokenLayout {
+            bos: 1,
+            visual: self.config.grid.num_tokens(),
+            text,
+            proprio: usize::from(self.proprio_proj.is_some()),
+            action: self.config.chunk,
+        }
+    }
+
+    /// The `[L, d]` input embeddings of a step, and the FLOPs they took.
+    pub fn embed(&self, obs: &Observation<'_>) -> Result<(Tensor<2>, u64), ModelError> {
+        let device = self.bos.val().device();
+        let grid = self.config.grid;
+        let patches = patchify(obs.frames, &grid)?;
+        let n = grid.num_tokens();
+        let pv = grid.patch_values();
+        let d = self.backbone.config().hidden;
+        let patches = Tensor::<2>::from_data(TensorData::new(patches, [n, pv]), &device);
+        let visual = self.patch_embed.forward(patches) + self.visual_pos.val();
+        let mut flops = crate::flops::matmul_flops(1, n, pv, d);
+        let vocab = self.tokenizer.len();
+        if let Some(&bad) = obs.prompt.iter().find(|&&id| id >= vocab) {
+            return Err(ModelError::Shape {
+                what: "prompt",
+                got: format!("id {bad}"),
+                expected: format!("ids below {vocab}"),
+            });
+        }
+        let ids: Vec<i64> = obs.prompt.iter().map(|&i| i as i64).collect();
+        let ids = Tensor::<2, burn::tensor::Int>::from_data(
+            TensorData::new(ids, [1, obs.prompt.len()]),
+            &device,
+        );
+        let words: Tensor<2> = self.word_embed.forward(ids).squeeze_dim(0);
+        let mut parts = vec![self.bos.val(), visual, words];
+        match (&self.proprio_proj, obs.proprio) {
+            (Some(proj), Some(p)) if p.len() == self.config.proprio_dim => {
+                let p = Tensor::<2>::from_data(TensorData::new(p.to_vec(), [1, p.len()]), &device);
+                parts.push(proj.forward(p));
+                flops += crate::flops::matmul_flops(1, 1, self.config.proprio_dim, d);
+            }
+            (None, None) => {}
+            (Some(_), given) => {
+                return Err(ModelError::Shape {
+                    what: "proprio",
+                    got: format!("{:?} values", given.map(<[f32]>::len)),
+                    expected: format!("{} values", self.config.proprio_dim),
+                });
+            }
+            (None, Some(p)) => {
+                return Err(ModelError::Shape {
+                    what: "proprio",
+                    got: format!("{} values", p.len()),
+                    expected: "none (the model takes no proprio)".into(),
+                });
+            }
+        }
+        parts.push(self.action_queries.val());
+        Ok((Tensor::cat(parts, 0), flops))
+    }
+
+    /// One control step under `plan`.
+    pub fn step(
+        &self,
+        obs: &Observation<'_>,
+        plan: &mut Plan,
+        cache: &mut KvCache,
+        probe: &mut dyn Probe,
+    ) -> Result<StepOutput, ModelError> {
+        let layout = self.layout(obs.prompt.len());
+        let (embeds, embed_flops) = self.embed(obs)?;
+        let planned = self
+            .backbone
+            .forward_planned(embeds, &layout, plan, cache, probe)?;
+        // The action queries are the last rows: they are always computed.
+        let chunk = self.config.chunk;
+        let rows = planned.hidden.dims()[0];
+        let queries = planned.hidden.clone().narrow(0, rows - chunk, chunk);
+        let d = self.backbone.config().hidden;
+        let raw = self.action_head.forward(queries);
+        let mut flops = planned.flops.clone();
+        flops.outside +=
+            embed_flops + crate::flops::matmul_flops(1, chunk, d, self.config.action_dim);
+        let values = raw.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let a = self.config.action_dim;
+        let actions = values.chunks(a).map(|row| self.unnormalize(row)).collect();
+        Ok(StepOutput {
+            actions,
+            flops,
+            planned,
+        })
+    }
+
+    /// Maps a normalised action in `[-1, 1]` to robot units with the stored bounds.
+    pub fn unnormalize(&self, row: &[f32]) -> Vec<f32> {
+        match &self.config.action_bounds {
+            None => row.to_vec(),
+            Some((lo, hi)) => row
+                .iter()
+                .zip(lo.iter().zip(hi))
+                .map(|(&x, (&l, &h))| l + (x + 1.0) * 0.5 * (h - l))
+                .collect(),
+        }
+    }
+
+    /// Saves `config.json` (the backbone, loadable by transformers), `vla.json`,
+    /// `tokenizer.json` and `model.safetensors` into `dir`, each file atomically.
+    pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
+        std::fs::create_dir_all(dir).map_err(|source| ModelError::Io {
+            path: dir.to_owned(),
+            source,
+        })?;
+        let json = |value: &dyn erased_json::Json| value.to_pretty();
+        crate::atomic_write(
+            &dir.join("config.json"),
+            json(&self.backbone.config().to_hf()).as_bytes(),
+        )?;
+        crate::atomic_write(
+            &dir.join("vla.json"),
+            json(&self.config.to_file()).as_bytes(),
+        )?;
+        crate::atomic_write(
+            &dir.join("tokenizer.json"),
+            json(&self.tokenizer).as_bytes(),
+        )?;
+        let mut tensors = llama_tensors(&self.backbone, "model.");
+        tensors.extend(self.wrapper_tensors());
+        write_safetensors(&dir.join("model.safetensors"), &tensors, None)
+    }
+
+    fn wrapper_tensors(&self) -> Vec<NamedTensor> {
+        let host2 = |name: &str, t: Tensor<2>| -> NamedTensor {
+            let dims = t.dims();
+            (
+                name.to_owned(),
+                t.into_data().try_to_vec::<f32>().unwrap_or_default(),
+                dims.to_vec(),
+            )
+        };
+        let host1 = |name: &str, t: Tensor<1>| -> NamedTensor {
+            let dims = t.dims();
+            (
+                name.to_owned(),
+                t.into_data().try_to_vec::<f32>().unwrap_or_default(),
+                dims.to_vec(),
+            )
+        };
+        let mut out = vec![
+            host2("vla.patch_embed.weight", self.patch_embed.weight.val()),
+            host2("vla.visual_pos", self.visual_pos.val()),
+            host2("vla.word_embed", self.word_embed.weight.val()),
+            host2("vla.bos", self.bos.val()),
+            host2("vla.action_queries", self.action_queries.val()),
+            host2("vla.action_head.weight", self.action_head.weight.val()),
+        ];
+        let biases = [
+            ("vla.patch_embed.bias", &self.patch_embed),
+            ("vla.action_head.bias", &self.action_head),
+        ];
+        for (name, l) in biases {
+            if let Some(b) = &l.bias {
+                out.push(host1(name, b.val()));
+            }
+        }
+        if let Some(p) = &self.proprio_proj {
+            out.push(host2("vla.proprio_proj.weight", p.weight.val()));
+            if let Some(b) = &p.bias {
+                out.push(host1("vla.proprio_proj.bias", b.val()));
+            }
+        }
+        out
+    }
+
+    /// Loads a policy saved by [`Vla::save`].
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
+        let backbone_cfg = read_hf_config(dir)?;
+        let vla_path = dir.join("vla.json");
+        let text = std::fs::read_to_string(&vla_path).map_err(|source| ModelError::Io {
+            path: vla_path.clone(),
+            source,
+        })?;
+        let file: VlaFile = serde_json::from_str(&text).map_err(|source| ModelError::Json {
+            path: vla_path.clone(),
+            source,
+        })?;
+        let config = VlaConfig::from_file(&file, &vla_path.display().to_string())?;
+        let tokenizer = Tokenizer::load(&dir.join("tokenizer.json"))?;
+        let tf = TensorFile::open(&dir.join("model.safetensors"))?;
+        let backbone = load_llama_tensors(&tf, "model.", backbone_cfg, device)?;
+        let d = backbone_cfg.hidden;
+        let pv = config.grid.patch_values();
+        let n = config.grid.num_tokens();
+        let linear = |name: &str, d_in: usize, d_out: usize| -> Result<Linear, ModelError> {
+            let w = tf.tensor(&format!("{name}.weight"), [d_in, d_out], device)?;
+            let b = tf.tensor(&format!("{name}.bias"), [d_out], device)?;
+            Ok(linear_from(w, Some(b)))
+        };
+        Ok(Vla {
+            patch_embed: linear("vla.patch_embed", pv, d)?,
+            visual_pos: Param::from_tensor(tf.tensor("vla.visual_pos", [n, d], device)?),
+            word_embed: Embedding {
+                weight: Param::from_tensor(tf.tensor(
+                    "vla.word_embed",
+                    [tokenizer.len(), d],
+                    device,
+                )?),
+            },
+            bos: Param::from_tensor(tf.tensor("vla.bos", [1, d], device)?),
+            proprio_proj: if config.proprio_dim > 0 {
+                Some(linear("vla.proprio_proj", config.proprio_dim, d)?)
+            } else {
+                None
+            },
+            action_queries: Param::from_tensor(tf.tensor(
+                "vla.action_queries",
+                [config.chunk, d],
+                device,
+            )?),
+            action_head: linear("vla.action_head", d, config.action_dim)?,
+            backbone,
+            config,
+            tokenizer,
+        })
+    }
+}
+
+/// Cuts every camera's HWC RGB8 frame into the grid's patches, flattened `(y, x, channel)`
+/// within a patch and scaled to `[-1, 1]`; tokens in camera order, row-major.
+///
+/// # Shapes
+/// - returns `L_v · patch²·3` values, token-major
+pub fn patchify(frames: &[&[u8]], grid: &VisualGrid) -> Result<Vec<f32>, ModelError> {
+    if frames.len() != grid.cameras() {
+        return Err(ModelError::Shape {
+            what: "frames",
+            got: format!("{} cameras", frames.len()),
+            expected: format!("{} cameras", grid.cameras()),
+        });
+    }
+    let (h, w) = grid.image_size();
+    let p = grid.patch();
+    let mut out = Vec::with_capacity(grid.num_tokens() * grid.patch_values());
+    for frame in frames {
+        if frame.len() != h * w * 3 {
+            return Err(ModelError::Shape {
+                what: "frame",
+                got: format!("{} bytes", frame.len()),
+                expected: format!("{h}×{w}×3 = {} bytes", h * w * 3),
+            });
+        }
+        for gy in 0..grid.rows() {
+            for gx in 0..grid.cols() {
+                for y in 0..p {
+                    let start = ((gy * p + y) * w + gx * p) * 3;
+                    out.extend(
+                        frame[start..start + p * 3]
+                            .iter()
+                            .map(|&v| v as f32 / 127.5 - 1.0),
+                    );
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+mod erased_json {
+    /// Pretty JSON of any serialisable value, for the save helpers.
+    pub trait Json {
+        fn to_pretty(&self) -> String;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn to_pretty(&self) -> String {
+            serde_json::to_string_pretty(self).unwrap_or_default() + "\n"
+        }
+    }
+}
