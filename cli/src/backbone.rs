@@ -72,11 +72,23 @@ fn hidden(args: &HiddenArgs) -> Result<()> {
     let out = model.forward_plain(input, usize::MAX);
     let out: Vec<f32> = out
         .into_data()
-        .to_vec::<f32>()
+        .try_to_vec::<f32>()
         .map_err(|e| anyhow::anyhow!("reading the output: {e:?}"))?;
     let out = Array2::from_shape_vec((seq, width), out)?;
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
     let tmp = args.out.with_extension("npy.tmp");
     write_npy(&tmp, &out).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    println!(
+        "wrote {}: final-norm hidden states [{seq}, {width}] of {} ({} layers, {} heads, {} kv heads)",
+        args.out.display(),
+        args.checkpoint.display(),
+        cfg.layers,
+        cfg.heads,
+        cfg.kv_heads
+    );
     Ok(())
 }

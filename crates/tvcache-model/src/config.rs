@@ -124,7 +124,7 @@ impl LlamaConfig {
         }
         let heads = hf.num_attention_heads;
         let kv_heads = hf.num_key_value_heads.unwrap_or(heads);
-        if kv_heads == 0 || heads % kv_heads != 0 {
+        if kv_heads == 0 || !heads.is_multiple_of(kv_heads) {
             return Err(bad(
                 "num_key_value_heads",
                 kv_heads.to_string(),
@@ -133,7 +133,7 @@ impl LlamaConfig {
         }
         let head_dim = match hf.head_dim {
             Some(h) => h,
-            None if hf.hidden_size % heads == 0 => hf.hidden_size / heads,
+            None if hf.hidden_size.is_multiple_of(heads) => hf.hidden_size / heads,
             None => {
                 return Err(bad(
                     "hidden_size",
@@ -142,7 +142,7 @@ impl LlamaConfig {
                 ));
             }
         };
-        if head_dim == 0 || head_dim % 2 != 0 {
+        if head_dim == 0 || !head_dim.is_multiple_of(2) {
             return Err(bad(
                 "head_dim",
                 head_dim.to_string(),

@@ -1,5 +1,7 @@
 //! Equivalence tests of the planned forward: every fast path against a slow one.
 
+#![allow(clippy::unwrap_used)]
+
 use std::collections::BTreeMap;
 
 use tvcache_model::flops::exact_layer_flops;

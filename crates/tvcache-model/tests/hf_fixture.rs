@@ -1,6 +1,8 @@
 //! The port against transformers: the fixture under `fixtures/hf-tiny-llama/` was written by
 //! `tools/make_hf_fixture.py` (transformers' `LlamaModel`, eager attention, float32).
 
+#![allow(clippy::unwrap_used)]
+
 use std::path::PathBuf;
 
 use ndarray::Array2;
