@@ -35,6 +35,7 @@ pub use llama::{
 };
 pub use planned::{
     CaptureRequest, KvCache, KvStorage, LayerAttention, NoProbe, PlannedOutput, Probe,
+    full_attention_entropy,
 };
 pub use tokenizer::{PROMPT_TEMPLATE, Tokenizer, prompt, split_words};
 pub use vla::{Observation, StepOutput, Vla, VlaConfig, VlaFile, patchify};

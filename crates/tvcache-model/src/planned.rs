@@ -35,6 +35,9 @@ pub struct CaptureRequest {
     pub head_mean: bool,
     /// Action-query→vision rows averaged over heads, `[L_a, L_v]`.
     pub action_mean: bool,
+    /// Mean row entropy of the head-mean attention over every query row and every key
+    /// (VLA-Cache's layer signal), computed on the device.
+    pub full_entropy: bool,
 }
 
 impl CaptureRequest {
@@ -43,10 +46,11 @@ impl CaptureRequest {
         per_head: false,
         head_mean: false,
         action_mean: false,
+        full_entropy: false,
     };
 
     fn any(&self) -> bool {
-        self.per_head || self.head_mean || self.action_mean
+        self.per_head || self.head_mean || self.action_mean || self.full_entropy
     }
 }
 
@@ -59,6 +63,8 @@ pub struct LayerAttention {
     pub head_mean: Option<Array2<f32>>,
     /// `[L_a, L_v]` if requested.
     pub action_mean: Option<Array2<f32>>,
+    /// VLA-Cache's layer entropy if requested (see [`full_attention_entropy`]).
+    pub full_entropy: Option<f32>,
 }
 
 /// Observes the forward layer by layer: says what to capture, receives it, and may drop visual
@@ -404,10 +410,12 @@ fn capture(
 ) -> LayerAttention {
     let [_, heads, _, _] = probs.dims();
     let n_keyed = keyed.len();
+    let full = request.full_entropy.then(|| probs.clone());
     let text_row = layout.bos + n_c;
     let action_row = text_row + layout.text + layout.proprio;
     // [1, N_H, n_q, n_k] → the visual key columns [1, N_H, n_q, n_keyed]
     let vis = probs.narrow(3, layout.bos, n_keyed);
+    let probs = full;
     let text = || vis.clone().narrow(2, text_row, layout.text);
     let spread = |data: Vec<f32>, rows: usize| -> Array2<f32> {
         let mut out = Array2::<f32>::zeros((rows, layout.visual));
@@ -438,7 +446,29 @@ fn capture(
         let rows = vis.narrow(2, action_row, layout.action).mean_dim(1);
         captured.action_mean = Some(spread(host(rows), layout.action));
     }
+    if let Some(probs) = probs {
+        captured.full_entropy = Some(full_attention_entropy(probs));
+    }
     captured
+}
+
+/// VLA-Cache's layer entropy, from its public code: average the attention over heads, take the
+/// Shannon entropy (nats) of every query row over all keys, and average over rows:
+/// `E = −(1/n_q) Σ_q Σ_k p̄_qk ln p̄_qk` with `p̄ = mean_heads(softmax)`. Rows already sum to one;
+/// zero entries contribute nothing (VLA-Cache adds 1e-10 inside the logarithm to the same end).
+///
+/// # Shapes
+/// - probs: `[1, N_H, n_q, n_k]` → one number
+pub fn full_attention_entropy(probs: Tensor<4>) -> f32 {
+    let mean = probs.mean_dim(1);
+    let terms = mean.clone() * mean.clamp_min(1e-30).log();
+    let entropy = terms.sum_dim(3).neg().mean();
+    entropy
+        .into_data()
+        .try_to_vec::<f32>()
+        .ok()
+        .and_then(|v| v.first().copied())
+        .unwrap_or(f32::NAN)
 }
 
 fn host(t: Tensor<4>) -> Vec<f32> {

@@ -499,6 +499,35 @@ pub fn patchify(frames: &[&[u8]], grid: &VisualGrid) -> Result<Vec<f32>, ModelEr
     Ok(out)
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn patchify_by_hand() {
+        // One 2×4 frame, 2-pixel patches: a 1×2 grid; pixel value = 10·y + x on every channel.
+        let grid = VisualGrid::new(1, 2, 2, 1).unwrap();
+        let frame: Vec<u8> = (0..2)
+            .flat_map(|y| (0..4).flat_map(move |x| [10 * y + x; 3]))
+            .collect();
+        let p = patchify(&[&frame], &grid).unwrap();
+        let raw: Vec<u8> = p
+            .iter()
+            .map(|v| ((v + 1.0) * 127.5).round() as u8)
+            .collect();
+        // Patch 0 holds x ∈ {0, 1}, patch 1 holds x ∈ {2, 3}, row by row.
+        let expect = |xs: [u8; 2]| -> Vec<u8> {
+            [0u8, 10]
+                .iter()
+                .flat_map(|&y| xs.iter().flat_map(move |&x| [y + x; 3]))
+                .collect()
+        };
+        assert_eq!(raw[..12], expect([0, 1])[..]);
+        assert_eq!(raw[12..], expect([2, 3])[..]);
+        assert!(patchify(&[&frame[1..]], &grid).is_err());
+    }
+}
+
 mod erased_json {
     /// Pretty JSON of any serialisable value, for the save helpers.
     pub trait Json {

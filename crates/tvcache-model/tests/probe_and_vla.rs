@@ -1,0 +1,306 @@
+//! Attention capture, in-forward drop hooks, and the VLA wrapper end to end.
+
+#![allow(clippy::unwrap_used)]
+
+use tvcache_model::{
+    CaptureRequest, Device, Init, LayerAttention, Llama, LlamaConfig, ModelError, NoProbe,
+    Observation, Probe, Tensor, TensorData, Tokenizer, Vla, VlaConfig,
+};
+use tvcache_types::{Plan, TokenLayout, VisualGrid};
+
+fn cfg() -> LlamaConfig {
+    LlamaConfig {
+        hidden: 32,
+        intermediate: 48,
+        layers: 4,
+        heads: 4,
+        kv_heads: 2,
+        head_dim: 8,
+        rms_eps: 1e-5,
+        rope_theta: 10_000.0,
+        max_positions: 64,
+        attention_bias: false,
+        mlp_bias: false,
+    }
+}
+
+const LAYOUT: TokenLayout = TokenLayout {
+    bos: 1,
+    visual: 12,
+    text: 5,
+    proprio: 1,
+    action: 3,
+};
+
+fn embeds() -> Tensor<2> {
+    let v = Init::new(3).normals(LAYOUT.len() * 32, 1.0);
+    Tensor::from_data(TensorData::new(v, [LAYOUT.len(), 32]), &Device::flex())
+}
+
+fn host(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+/// Records what it is given at every layer; drops `drop` from `at + 1` on after layer `at`.
+struct Recorder {
+    request: CaptureRequest,
+    seen: Vec<LayerAttention>,
+    drop: Vec<usize>,
+    at: usize,
+}
+
+impl Probe for Recorder {
+    fn request(&self, _layer: usize) -> CaptureRequest {
+        self.request
+    }
+    fn after_layer(
+        &mut self,
+        layer: usize,
+        attention: LayerAttention,
+        plan: &mut Plan,
+    ) -> Result<(), ModelError> {
+        if layer == self.at {
+            for &j in &self.drop {
+                plan.set_drop_from(j, layer + 1)?;
+            }
+        }
+        self.seen.push(attention);
+        Ok(())
+    }
+}
+
+fn all_requests() -> CaptureRequest {
+    CaptureRequest {
+        per_head: true,
+        head_mean: true,
+        action_mean: true,
+        full_entropy: true,
+    }
+}
+
+#[test]
+fn captured_slices_agree_with_each_other() {
+    let m = Llama::random(cfg(), &mut Init::new(1), &Device::flex());
+    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let mut plan = Plan::compute_all(4, 12);
+    plan.set_drop_from(4, 0).unwrap();
+    let mut probe = Recorder {
+        request: all_requests(),
+        seen: vec![],
+        drop: vec![],
+        at: usize::MAX,
+    };
+    m.forward_planned(embeds(), &LAYOUT, &mut plan, &mut cache, &mut probe)
+        .unwrap();
+    assert_eq!(probe.seen.len(), 4);
+    for a in &probe.seen {
+        let per_head = a.per_head.as_ref().unwrap();
+        let mean = a.head_mean.as_ref().unwrap();
+        assert_eq!(per_head.dim(), (4, 5, 12));
+        let diff = (&per_head.mean_axis(ndarray::Axis(0)).unwrap() - mean)
+            .iter()
+            .fold(0.0f32, |m, v| m.max(v.abs()));
+        assert!(diff < 1e-6, "head mean differs by {diff}");
+        // The dropped token's column is empty; rows carry at most the whole softmax mass.
+        assert!(mean.column(4).iter().all(|&v| v == 0.0));
+        assert!(
+            mean.rows()
+                .into_iter()
+                .all(|r| r.sum() > 0.0 && r.sum() <= 1.0 + 1e-5)
+        );
+        assert_eq!(a.action_mean.as_ref().unwrap().dim(), (3, 12));
+        let h = a.full_entropy.unwrap();
+        assert!(h > 0.0 && h < (LAYOUT.len() as f32).ln(), "entropy {h}");
+    }
+}
+
+#[test]
+fn captured_attention_is_the_same_under_reuse_of_the_same_input() {
+    let m = Llama::random(cfg(), &mut Init::new(1), &Device::flex());
+    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let request = CaptureRequest {
+        head_mean: true,
+        ..CaptureRequest::NONE
+    };
+    let mut full = Recorder {
+        request,
+        seen: vec![],
+        drop: vec![],
+        at: usize::MAX,
+    };
+    m.forward_planned(
+        embeds(),
+        &LAYOUT,
+        &mut Plan::compute_all(4, 12),
+        &mut cache,
+        &mut full,
+    )
+    .unwrap();
+    let mut plan = Plan::compute_all(4, 12);
+    for j in 0..8 {
+        plan.set_reuse_from(j, 1).unwrap();
+    }
+    let mut reused = Recorder {
+        request,
+        seen: vec![],
+        drop: vec![],
+        at: usize::MAX,
+    };
+    m.forward_planned(embeds(), &LAYOUT, &mut plan, &mut cache, &mut reused)
+        .unwrap();
+    for (a, b) in full.seen.iter().zip(&reused.seen) {
+        let diff = (a.head_mean.as_ref().unwrap() - b.head_mean.as_ref().unwrap())
+            .iter()
+            .fold(0.0f32, |m, v| m.max(v.abs()));
+        assert!(diff < 1e-5, "{diff}");
+    }
+}
+
+#[test]
+fn a_hook_that_drops_equals_the_same_drops_planned_ahead() {
+    let m = Llama::random(cfg(), &mut Init::new(1), &Device::flex());
+    let request = CaptureRequest {
+        action_mean: true,
+        ..CaptureRequest::NONE
+    };
+    let mut hook = Recorder {
+        request,
+        seen: vec![],
+        drop: vec![2, 5, 9],
+        at: 1,
+    };
+    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let mut plan = Plan::compute_all(4, 12);
+    let a = m
+        .forward_planned(embeds(), &LAYOUT, &mut plan, &mut cache, &mut hook)
+        .unwrap();
+    let mut ahead = Plan::compute_all(4, 12);
+    for j in [2, 5, 9] {
+        ahead.set_drop_from(j, 2).unwrap();
+    }
+    assert_eq!(plan, ahead, "the executed plan records the hook's drops");
+    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let b = m
+        .forward_planned(
+            embeds(),
+            &LAYOUT,
+            &mut ahead.clone(),
+            &mut cache,
+            &mut NoProbe,
+        )
+        .unwrap();
+    assert_eq!(a.positions, b.positions);
+    let diff = host(a.hidden)
+        .iter()
+        .zip(host(b.hidden))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    assert!(diff < 1e-6, "{diff}");
+    assert_eq!(a.flops, b.flops);
+}
+
+fn vla() -> Vla {
+    let grid = VisualGrid::new(2, 3, 4, 2).unwrap();
+    let config = VlaConfig {
+        grid,
+        action_dim: 3,
+        chunk: 2,
+        proprio_dim: 2,
+        action_bounds: Some((vec![-1.0, 0.0, 10.0], vec![1.0, 2.0, 20.0])),
+    };
+    let tok = Tokenizer::from_instructions(["push the block"]);
+    Vla::random(cfg(), config, tok, 5, &Device::flex())
+}
+
+fn frames(seed: u8) -> Vec<Vec<u8>> {
+    (0..2)
+        .map(|c| {
+            (0..8 * 12 * 3)
+                .map(|i| (i as u8).wrapping_mul(7).wrapping_add(seed + c))
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn vla_step_save_and_load_round_trip() {
+    let v = vla();
+    let f = frames(1);
+    let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+    let prompt = v.encode("push the block");
+    let obs = Observation {
+        frames: &refs,
+        prompt: &prompt,
+        proprio: Some(&[0.1, -0.2]),
+    };
+    let layout = v.layout(prompt.len());
+    assert_eq!((layout.visual, layout.proprio, layout.action), (12, 1, 2));
+    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let out = v
+        .step(
+            &obs,
+            &mut Plan::compute_all(4, 12),
+            &mut cache,
+            &mut NoProbe,
+        )
+        .unwrap();
+    assert_eq!(out.actions.len(), 2);
+    assert!(out.actions.iter().all(|a| a.len() == 3));
+    assert!(out.flops.outside > 0 && out.flops.total() > out.flops.outside);
+
+    let dir = std::env::temp_dir().join(format!("tvcache-vla-{}", std::process::id()));
+    v.save(&dir).unwrap();
+    let back = Vla::load(&dir, &Device::flex()).unwrap();
+    let mut cache = back.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let again = back
+        .step(
+            &obs,
+            &mut Plan::compute_all(4, 12),
+            &mut cache,
+            &mut NoProbe,
+        )
+        .unwrap();
+    assert_eq!(out.actions, again.actions);
+    // The saved backbone is a valid HF checkpoint of its own.
+    let hf = tvcache_model::load_hf_llama(&dir, &Device::flex()).unwrap();
+    assert_eq!(hf.config(), v.backbone.config());
+}
+
+#[test]
+fn vla_rejects_bad_observations() {
+    let v = vla();
+    let f = frames(1);
+    let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+    let prompt = v.encode("push the block");
+    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut plan = Plan::compute_all(4, 12);
+    let no_proprio = Observation {
+        frames: &refs,
+        prompt: &prompt,
+        proprio: None,
+    };
+    assert!(
+        v.step(&no_proprio, &mut plan, &mut cache, &mut NoProbe)
+            .unwrap_err()
+            .to_string()
+            .contains("proprio")
+    );
+    let one = [refs[0]];
+    let one_camera = Observation {
+        frames: &one,
+        prompt: &prompt,
+        proprio: Some(&[0.0, 0.0]),
+    };
+    assert!(
+        v.step(&one_camera, &mut plan, &mut cache, &mut NoProbe)
+            .unwrap_err()
+            .to_string()
+            .contains("2 cameras")
+    );
+}
+
+#[test]
+fn unnormalize_by_hand() {
+    // x = 0 maps to the middle of [low, high]; x = 1 to high.
+    assert_eq!(vla().unnormalize(&[0.0, 1.0, -1.0]), vec![0.0, 2.0, 10.0]);
+}
