@@ -1,7 +1,13 @@
 //! `tvcache`: training-free visual-token caching for VLA inference, from the command line.
 
 mod backbone;
+mod capture;
 mod flops;
+mod init_model;
+mod progress;
+mod proxy;
+mod replay;
+mod run;
 
 use std::process::ExitCode;
 
@@ -22,6 +28,10 @@ enum Command {
     Backbone(backbone::BackboneCommand),
     /// FLOPs of a model or preset under a reuse/drop schedule, exact and by the papers' convention.
     Flops(flops::FlopsArgs),
+    /// Replay recorded episodes through a caching method and report proxies, FLOPs and latency.
+    Run(run::RunArgs),
+    /// Write a randomly initialised policy shaped for a dataset.
+    InitModel(init_model::InitModelArgs),
 }
 
 fn main() -> ExitCode {
@@ -36,6 +46,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Backbone(cmd) => backbone::run(cmd),
         Command::Flops(args) => flops::run(&args),
+        Command::Run(args) => run::run(&args),
+        Command::InitModel(args) => init_model::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

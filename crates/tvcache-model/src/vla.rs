@@ -51,6 +51,9 @@ pub struct VlaFile {
     /// See `action_low`.
     #[serde(default)]
     pub action_high: Option<Vec<f32>>,
+    /// The action dimension that opens/closes the gripper (compared by sign in the proxies).
+    #[serde(default)]
+    pub gripper_dim: Option<usize>,
 }
 
 /// The validated wrapper configuration.
@@ -66,6 +69,8 @@ pub struct VlaConfig {
     pub proprio_dim: usize,
     /// Un-normalisation bounds, if trained.
     pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
+    /// The gripper's action dimension, if any.
+    pub gripper_dim: Option<usize>,
 }
 
 impl VlaConfig {
@@ -114,12 +119,20 @@ impl VlaConfig {
                 ));
             }
         };
+        if let Some(g) = f.gripper_dim.filter(|&g| g >= f.action_dim) {
+            return Err(bad(
+                "gripper_dim",
+                g.to_string(),
+                "must be below action_dim",
+            ));
+        }
         Ok(VlaConfig {
             grid,
             action_dim: f.action_dim,
             chunk: f.chunk,
             proprio_dim: f.proprio_dim,
             action_bounds,
+            gripper_dim: f.gripper_dim,
         })
     }
 
@@ -135,6 +148,7 @@ impl VlaConfig {
             proprio_dim: self.proprio_dim,
             action_low: self.action_bounds.as_ref().map(|b| b.0.clone()),
             action_high: self.action_bounds.as_ref().map(|b| b.1.clone()),
+            gripper_dim: self.gripper_dim,
         }
     }
 }

@@ -407,3 +407,20 @@ impl Naive {
         (out, positions)
     }
 }
+
+/// The deprecated burn-ndarray backend computes the same forward as burn-flex.
+#[cfg(feature = "ndarray")]
+#[test]
+fn ndarray_backend_matches_flex() {
+    let flex = model();
+    let nd_device = tvcache_model::Backend::NdArray.device();
+    let nd = Llama::random(config(), &mut Init::new(7), &nd_device);
+    let e = embeds(0);
+    let input = Tensor::<2>::from_data(
+        TensorData::new(e.clone(), [LAYOUT.len(), config().hidden]),
+        &nd_device,
+    );
+    let got = host(nd.forward_plain(input.unsqueeze(), LAYOUT.action_range().start));
+    let diff = max_diff(&got, &plain(&flex, &e));
+    assert!(diff <= 1e-5, "max |diff| = {diff}");
+}

@@ -207,6 +207,7 @@ fn vla() -> Vla {
         chunk: 2,
         proprio_dim: 2,
         action_bounds: Some((vec![-1.0, 0.0, 10.0], vec![1.0, 2.0, 20.0])),
+        gripper_dim: None,
     };
     let tok = Tokenizer::from_instructions(["push the block"]);
     Vla::random(cfg(), config, tok, 5, &Device::flex())

@@ -1,0 +1,145 @@
+//! `tvcache init-model`: a randomly initialised policy shaped for a dataset.
+//!
+//! The shape (grid, cameras, action and proprio widths, action bounds, vocabulary) is read from
+//! the episodes; the backbone size from the flags. Its weights are a deterministic function of
+//! the seed. An untrained model's attention carries no task structure: it exercises every code
+//! path and gives exact FLOPs, but its success proxies measure nothing (`tvcache train` does).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use tvcache_episodes::Dataset;
+use tvcache_model::{Backend, HfLlamaConfig, LlamaConfig, Tokenizer, Vla, VlaConfig};
+use tvcache_types::VisualGrid;
+
+/// Arguments of `init-model`.
+#[derive(Debug, Args)]
+pub struct InitModelArgs {
+    /// Dataset whose episodes fix the model's inputs and outputs.
+    #[arg(long)]
+    episodes: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Decoder layers (K = 4 reuse layers with d_min = 2 need at least 7).
+    #[arg(long, default_value_t = 8)]
+    layers: usize,
+    /// Model width d.
+    #[arg(long, default_value_t = 128)]
+    hidden: usize,
+    /// Attention heads.
+    #[arg(long, default_value_t = 8)]
+    heads: usize,
+    /// Key/value heads (grouped-query attention when below --heads).
+    #[arg(long, default_value_t = 8)]
+    kv_heads: usize,
+    /// MLP width m (LLaMA-2-7B's ratio m/d = 11008/4096 ≈ 2.69 by default).
+    #[arg(long)]
+    intermediate: Option<usize>,
+    /// Patch side in pixels (14, OpenVLA's).
+    #[arg(long, default_value_t = 14)]
+    patch: usize,
+    /// Action chunk length (OpenVLA-OFT predicts 8 steps).
+    #[arg(long, default_value_t = 8)]
+    chunk: usize,
+    /// The gripper's action dimension, compared by sign in the proxies.
+    #[arg(long)]
+    gripper_dim: Option<usize>,
+    /// Seed of the weights.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// Runs the subcommand.
+pub fn run(args: &InitModelArgs) -> Result<()> {
+    let ds = Dataset::open(&args.episodes)?;
+    let first = &ds.episodes[0];
+    let (h, w) = first.image_size;
+    let cameras = first.cameras.len().max(1);
+    let Some(grid) = VisualGrid::for_image(h, w, args.patch, cameras) else {
+        bail!(
+            "--patch: {} does not divide the episodes' image_size [{h}, {w}]",
+            args.patch
+        );
+    };
+    let a = first.action_dim();
+    let p = first
+        .proprio
+        .as_ref()
+        .and_then(|r| r.first())
+        .map_or(0, Vec::len);
+    let mut lo = vec![f32::INFINITY; a];
+    let mut hi = vec![f32::NEG_INFINITY; a];
+    for ep in &ds.episodes {
+        if ep.image_size != (h, w) || ep.cameras.len().max(1) != cameras || ep.action_dim() != a {
+            bail!(
+                "{}: episodes differ in image_size, cameras or action width from {}",
+                ep.dir.display(),
+                first.dir.display()
+            );
+        }
+        for row in &ep.actions {
+            for d in 0..a {
+                lo[d] = lo[d].min(row[d]);
+                hi[d] = hi[d].max(row[d]);
+            }
+        }
+    }
+    let hf = HfLlamaConfig {
+        hidden_size: args.hidden,
+        intermediate_size: args
+            .intermediate
+            .unwrap_or((args.hidden as f64 * 11008.0 / 4096.0).round() as usize),
+        num_hidden_layers: args.layers,
+        num_attention_heads: args.heads,
+        num_key_value_heads: Some(args.kv_heads),
+        head_dim: None,
+        rms_norm_eps: 1e-5,
+        rope_theta: Some(10_000.0),
+        rope_parameters: None,
+        rope_scaling: None,
+        max_position_embeddings: 1024,
+        hidden_act: "silu".into(),
+        attention_bias: false,
+        mlp_bias: false,
+        vocab_size: None,
+    };
+    let backbone = LlamaConfig::from_hf(&hf, "command line")?;
+    let config = VlaConfig {
+        grid,
+        action_dim: a,
+        chunk: args.chunk,
+        proprio_dim: p,
+        action_bounds: Some((lo, hi)),
+        gripper_dim: args.gripper_dim,
+    };
+    if args.chunk == 0 {
+        bail!("--chunk: 0 must be positive");
+    }
+    let tokenizer =
+        Tokenizer::from_instructions(ds.episodes.iter().map(|e| e.instruction.as_str()));
+    let model = Vla::random(
+        backbone,
+        config,
+        tokenizer,
+        args.seed,
+        &Backend::default().device(),
+    );
+    model
+        .save(&args.out)
+        .with_context(|| format!("saving to {}", args.out.display()))?;
+    println!(
+        "wrote {}: {} layers, d = {}, {} heads, {} visual tokens, {} actions × {} steps, {} proprio, vocabulary {}",
+        args.out.display(),
+        args.layers,
+        args.hidden,
+        args.heads,
+        grid.num_tokens(),
+        a,
+        args.chunk,
+        p,
+        model.tokenizer().len()
+    );
+    Ok(())
+}

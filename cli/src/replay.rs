@@ -1,0 +1,228 @@
+//! Replaying recorded episodes through a caching method.
+//!
+//! One [`Replayer`] serves a whole run: the model, the router and the two caches (the method's
+//! and the full-token reference's) are built once and reset at every episode start, so nothing
+//! grows with episode length but the per-step records themselves.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use ndarray::ArrayView2;
+use serde::Serialize;
+use tvcache_episodes::Episode;
+use tvcache_methods::{PreviousStep, Router};
+use tvcache_model::{Device, KvCache, NoProbe, Observation, Vla};
+use tvcache_similarity::Frame;
+use tvcache_types::{Plan, TextVisionAttention};
+
+use crate::capture::{CaptureProbe, Captured};
+use crate::proxy::{MatchRule, matches, normalized_l1};
+
+/// Everything measured at one query of the policy.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepRecord {
+    /// Frame index of the query.
+    pub t: usize,
+    /// Model latency (embedding, planned forward, action head), ms.
+    pub model_ms: f64,
+    /// Routing latency by component, ms: patch similarity, head filtering, token selection,
+    /// reuse-layer selection, bookkeeping, total.
+    pub routing_ms: [f64; 6],
+    /// Exact FLOPs executed.
+    pub flops: u64,
+    /// FLOPs under the papers' convention.
+    pub flops_convention: f64,
+    /// Mean fraction of visual tokens computed per layer, as executed.
+    pub effective_retention: f64,
+    /// |P_static|, |P_task|, |P_reuse| of the routing decision.
+    pub sets: [usize; 3],
+    /// Reuse layers the schedule chose (TVCache) or applied (VLA-Cache).
+    pub reuse_layers: Vec<usize>,
+    /// Reuses the cache refused (missing or stale entries).
+    pub forced: usize,
+    /// Actions executed from this query's chunk.
+    pub executed: usize,
+    /// Of those, how many match the expert's.
+    pub match_expert: usize,
+    /// Of those, how many match the full-token model's.
+    pub match_full: usize,
+    /// Sum over executed actions of the range-normalised L1 error to the expert.
+    pub l1_expert: f64,
+    /// Sum over executed actions of the range-normalised L1 error to the full-token model.
+    pub l1_full: f64,
+}
+
+/// The per-episode result.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeRecord {
+    /// Episode directory.
+    pub dir: String,
+    /// Task name.
+    pub task: String,
+    /// One record per query.
+    pub steps: Vec<StepRecord>,
+}
+
+/// Replays episodes through one method.
+pub struct Replayer<'m> {
+    model: &'m Vla,
+    router: Router,
+    cache: KvCache,
+    reference: KvCache,
+    rule: MatchRule,
+    query_every: usize,
+}
+
+impl<'m> Replayer<'m> {
+    /// A replayer for `router` on `model`.
+    pub fn new(
+        model: &'m Vla,
+        router: Router,
+        rule: MatchRule,
+        query_every: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let visual = model.config().grid.num_tokens();
+        let cache = model.backbone.new_cache(visual, None, device)?;
+        let reference = model.backbone.new_cache(visual, None, device)?;
+        if query_every == 0 || query_every > model.config().chunk {
+            bail!(
+                "--query-every: {query_every} must be between 1 and the model's chunk length {}",
+                model.config().chunk
+            );
+        }
+        Ok(Replayer {
+            model,
+            router,
+            cache,
+            reference,
+            rule,
+            query_every,
+        })
+    }
+
+    /// Replays one episode; `ranges` are the expert action ranges of its task.
+    pub fn episode(
+        &mut self,
+        ep: &Episode,
+        ranges: &[f64],
+        mut on_step: impl FnMut(),
+    ) -> Result<EpisodeRecord> {
+        let cfg = self.model.config();
+        let cameras = cfg.grid.cameras();
+        let (h, w) = cfg.grid.image_size();
+        self.cache.reset();
+        self.reference.reset();
+        let prompt = self.model.encode(&ep.instruction);
+        let layers = self.model.backbone.config().layers;
+        let visual = cfg.grid.num_tokens();
+        let vanilla = self.router.needs().is_nothing();
+        let mut previous: Option<(Vec<Vec<u8>>, Captured)> = None;
+        let mut steps = Vec::new();
+        for t in (0..ep.len()).step_by(self.query_every) {
+            let frames: Vec<Vec<u8>> = (0..cameras)
+                .map(|c| ep.load_frame(t, c))
+                .collect::<Result<_, _>>()?;
+            let current: Vec<Frame<'_>> = frames
+                .iter()
+                .map(|f| Frame::new(h, w, f))
+                .collect::<Result<_, _>>()
+                .context("current frame")?;
+            let routed = match &previous {
+                None => self.router.route(None, &current)?,
+                Some((prev_frames, captured)) => {
+                    let prev: Vec<Frame<'_>> = prev_frames
+                        .iter()
+                        .map(|f| Frame::new(h, w, f))
+                        .collect::<Result<_, _>>()
+                        .context("previous frame")?;
+                    let per_head = captured
+                        .per_head
+                        .as_ref()
+                        .map(|a| TextVisionAttention::new(a.view()))
+                        .transpose()?;
+                    let means: Vec<ArrayView2<'_, f32>> =
+                        captured.head_mean.iter().map(|a| a.view()).collect();
+                    let step = PreviousStep {
+                        frames: &prev,
+                        per_head,
+                        head_mean: (!means.is_empty()).then_some(means.as_slice()),
+                        full_entropy: (!captured.full_entropy.is_empty())
+                            .then_some(captured.full_entropy.as_slice()),
+                    };
+                    self.router.route(Some(&step), &current)?
+                }
+            };
+            let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
+            let proprio = ep
+                .proprio
+                .as_ref()
+                .map(|p| p[t].as_slice())
+                .filter(|_| cfg.proprio_dim > 0);
+            let obs = Observation {
+                frames: &refs,
+                prompt: &prompt,
+                proprio,
+            };
+            let mut plan: Plan = routed.plan;
+            let mut probe = CaptureProbe::new(self.router.needs());
+            let start = Instant::now();
+            let out = self
+                .model
+                .step(&obs, &mut plan, &mut self.cache, &mut probe)?;
+            let model_ms = start.elapsed().as_secs_f64() * 1e3;
+            let full_actions = if vanilla {
+                out.actions.clone()
+            } else {
+                let mut all = Plan::compute_all(layers, visual);
+                self.model
+                    .step(&obs, &mut all, &mut self.reference, &mut NoProbe)?
+                    .actions
+            };
+            let executed = self.query_every.min(ep.len() - t);
+            let mut rec = StepRecord {
+                t,
+                model_ms,
+                routing_ms: routed
+                    .timings
+                    .components()
+                    .map(|(_, d)| d.as_secs_f64() * 1e3),
+                flops: out.flops.total(),
+                flops_convention: out.flops.convention_total(),
+                effective_retention: plan.effective_retention(),
+                sets: [
+                    routed.stats.static_count(),
+                    routed.stats.task_count(),
+                    routed.stats.reuse_count(),
+                ],
+                reuse_layers: routed.stats.reuse_layers.clone(),
+                forced: out.planned.enforced.forced(),
+                executed,
+                match_expert: 0,
+                match_full: 0,
+                l1_expert: 0.0,
+                l1_full: 0.0,
+            };
+            let executed_rows = out
+                .actions
+                .iter()
+                .zip(&ep.actions[t..])
+                .zip(&full_actions)
+                .take(executed);
+            for ((a, expert), full) in executed_rows {
+                rec.match_expert += usize::from(matches(a, expert, ranges, &self.rule));
+                rec.match_full += usize::from(matches(a, full, ranges, &self.rule));
+                rec.l1_expert += normalized_l1(a, expert, ranges, &self.rule);
+                rec.l1_full += normalized_l1(a, full, ranges, &self.rule);
+            }
+            steps.push(rec);
+            previous = Some((frames, probe.captured));
+            on_step();
+        }
+        Ok(EpisodeRecord {
+            dir: ep.dir.display().to_string(),
+            task: ep.task.clone(),
+            steps,
+        })
+    }
+}

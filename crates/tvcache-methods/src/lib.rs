@@ -1,0 +1,48 @@
+//! The per-step routers of the caching methods: the algorithm crates composed into one
+//! [`tvcache_types::Plan`] per robot control step (paper §III, and VLA-Cache as its public code
+//! runs).
+//!
+//! A caching method is one choice on each of two sides ([`Method::mechanisms`]):
+//!
+//! - the token side ([`Relevance`]): `P_static` by temporal patch similarity (§III-B), then the
+//!   task-relevant `P_task` from the previous step's text→vision attention at one layer
+//!   ([`RelevanceLayer`]), averaged over every head (VLA-Cache) or over the heads that head
+//!   filtering selects (TVCache, §III-C); `P_reuse = P_static \ P_task`;
+//! - the layer side ([`Schedule`]): VLA-Cache's damped proportions at fixed layers, from the
+//!   entropies of the full attention, or TVCache's `K` reuse layers under `d_min` with the
+//!   proportions `γ`, from the entropies of the text→vision head means (§III-D). The order of
+//!   `P_reuse` travels with the schedule ([`Schedule::reuse_order`]).
+//!
+//! `vanilla` routes nothing; `vla-cache+head` and `vla-cache+layer` swap one of VLA-Cache's sides
+//! for TVCache's. A [`Router`] is built once per episode from a [`RouterConfig`] (every default,
+//! with its source); each step it reads the [`PreviousStep`] (frames and the attention that
+//! [`Router::needs`] asked the model to capture) and returns a [`Routed`]: the plan, the
+//! [`RoutingTimings`] of the paper's runtime table (§V, "Runtime overhead") and the
+//! [`RoutingStats`]. A step without a previous step, or whose attention was not captured,
+//! computes everything.
+//!
+//! The crate decides plans and never executes them: it knows nothing about burn, tensors or the
+//! cache store, and adds no formula of its own beyond the relevance-layer scaling.
+#![deny(missing_docs)]
+
+mod config;
+mod error;
+#[cfg(test)]
+mod fixture;
+mod method;
+mod needs;
+mod previous_step;
+mod relevance_layer;
+mod routed;
+mod router;
+mod timings;
+
+pub use config::RouterConfig;
+pub use error::MethodsError;
+pub use method::{Method, Relevance, ReuseOrder, Schedule};
+pub use needs::Needs;
+pub use previous_step::PreviousStep;
+pub use relevance_layer::{RelevanceLayer, VLA_CACHE_RELEVANCE_DEPTH, VLA_CACHE_RELEVANCE_LAYER};
+pub use routed::{Outcome, Routed, RoutingStats};
+pub use router::Router;
+pub use timings::RoutingTimings;

@@ -1,0 +1,195 @@
+use std::fmt;
+use std::str::FromStr;
+
+use crate::MethodsError;
+
+/// A caching method: how one control step decides which visual tokens are reused where.
+///
+/// Every caching method is one choice of two mechanisms, the token side ([`Relevance`]: which
+/// heads rank the visual tokens by task relevance) and the layer side ([`Schedule`]: at which
+/// layers the reusable tokens are reused). The ablations swap one of VLA-Cache's mechanisms for
+/// TVCache's, so `tvcache` is `vla-cache` with both swapped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Method {
+    /// Full-token inference: every token computed at every layer, no routing.
+    Vanilla,
+    /// VLA-Cache as its public code runs: all-head relevance, its own layer schedule.
+    VlaCache,
+    /// TVCache (paper §III): head-filtered relevance, reuse-layer selection.
+    TvCache,
+    /// VLA-Cache with TVCache's head filtering (token side swapped).
+    VlaCacheHead,
+    /// VLA-Cache with TVCache's reuse-layer selection (layer side swapped).
+    VlaCacheLayer,
+}
+
+/// Which attention heads rank the visual tokens by task relevance (the token side).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Relevance {
+    /// The plain mean over every head (VLA-Cache).
+    AllHeads,
+    /// The heads selected by the score `S = α·I − β·H` (TVCache, paper §III-C).
+    FilteredHeads,
+}
+
+/// Where across depth the reusable tokens are reused (the layer side).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Schedule {
+    /// VLA-Cache's damped proportions at fixed layers, from full-attention entropies.
+    VlaCache,
+    /// TVCache's `K` layers under `d_min` with proportions `γ` (paper §III-D), from text→vision
+    /// entropies.
+    TvCache,
+}
+
+/// The order of `P_reuse` handed to the layer schedule, whose shallowest reuse layers take a
+/// prefix of it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ReuseOrder {
+    /// Ascending token index: VLA-Cache's code sorts its reusable patches by position.
+    Ascending,
+    /// `P_static`'s order, similarity descending: the most static tokens reused shallowest.
+    Similarity,
+}
+
+impl Method {
+    /// Every method, in the order reports list them.
+    pub const ALL: [Method; 5] = [
+        Method::Vanilla,
+        Method::VlaCache,
+        Method::TvCache,
+        Method::VlaCacheHead,
+        Method::VlaCacheLayer,
+    ];
+
+    /// The CLI name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Vanilla => "vanilla",
+            Method::VlaCache => "vla-cache",
+            Method::TvCache => "tvcache",
+            Method::VlaCacheHead => "vla-cache+head",
+            Method::VlaCacheLayer => "vla-cache+layer",
+        }
+    }
+
+    /// The token side and the layer side, or `None` for [`Method::Vanilla`], which routes nothing.
+    pub fn mechanisms(self) -> Option<(Relevance, Schedule)> {
+        match self {
+            Method::Vanilla => None,
+            Method::VlaCache => Some((Relevance::AllHeads, Schedule::VlaCache)),
+            Method::TvCache => Some((Relevance::FilteredHeads, Schedule::TvCache)),
+            Method::VlaCacheHead => Some((Relevance::FilteredHeads, Schedule::VlaCache)),
+            Method::VlaCacheLayer => Some((Relevance::AllHeads, Schedule::TvCache)),
+        }
+    }
+}
+
+impl Schedule {
+    /// The `P_reuse` order this schedule consumes.
+    ///
+    /// The order only decides which reusable tokens the shallow reuse layers take, which is the
+    /// layer side's question ("where", §III-D), not the token side's ("what", §III-C). So it
+    /// travels with the schedule: VLA-Cache's schedule gets the ascending order its code uses,
+    /// TVCache's depth-aware proportions get the similarity order. `vla-cache+head` then differs
+    /// from `vla-cache` only in `P_task`, and `vla-cache+layer` only in where the tokens are reused.
+    pub fn reuse_order(self) -> ReuseOrder {
+        match self {
+            Schedule::VlaCache => ReuseOrder::Ascending,
+            Schedule::TvCache => ReuseOrder::Similarity,
+        }
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Method {
+    type Err = MethodsError;
+
+    /// The exact CLI name, as [`Method::name`] writes it.
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.name() == name)
+            .ok_or_else(|| MethodsError::UnknownMethod {
+                name: name.to_owned(),
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn check(name: &str, expected: Result<Method, MethodsError>) {
+        assert_eq!(name.parse::<Method>(), expected, "{name:?}");
+        if let Ok(method) = expected {
+            assert_eq!(method.to_string(), name, "round trip");
+        }
+    }
+
+    #[test]
+    fn cli_names_round_trip() {
+        check("vanilla", Ok(Method::Vanilla));
+        check("vla-cache", Ok(Method::VlaCache));
+        check("tvcache", Ok(Method::TvCache));
+        check("vla-cache+head", Ok(Method::VlaCacheHead));
+        check("vla-cache+layer", Ok(Method::VlaCacheLayer));
+    }
+
+    #[test]
+    fn unknown_names_are_typed_errors() {
+        for name in ["", "TVCache", "vla_cache", "vla-cache+", "tvcache "] {
+            check(
+                name,
+                Err(MethodsError::UnknownMethod {
+                    name: name.to_owned(),
+                }),
+            );
+        }
+        let message = "x".parse::<Method>().expect_err("unknown").to_string();
+        assert!(message.contains("`x`") && message.contains("vla-cache+layer"));
+    }
+
+    #[test]
+    fn ablations_swap_one_mechanism_each() {
+        use Relevance::{AllHeads, FilteredHeads};
+        use ReuseOrder::{Ascending, Similarity};
+        let table = [
+            (Method::Vanilla, None, None),
+            (
+                Method::VlaCache,
+                Some((AllHeads, Schedule::VlaCache)),
+                Some(Ascending),
+            ),
+            (
+                Method::TvCache,
+                Some((FilteredHeads, Schedule::TvCache)),
+                Some(Similarity),
+            ),
+            (
+                Method::VlaCacheHead,
+                Some((FilteredHeads, Schedule::VlaCache)),
+                Some(Ascending),
+            ),
+            (
+                Method::VlaCacheLayer,
+                Some((AllHeads, Schedule::TvCache)),
+                Some(Similarity),
+            ),
+        ];
+        assert_eq!(table.map(|row| row.0), Method::ALL, "one row per method");
+        for (method, mechanisms, order) in table {
+            assert_eq!(method.mechanisms(), mechanisms, "{method}");
+            assert_eq!(
+                method.mechanisms().map(|(_, s)| s.reuse_order()),
+                order,
+                "{method}"
+            );
+        }
+    }
+}
