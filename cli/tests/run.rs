@@ -1,0 +1,288 @@
+//! `tvcache run` on the bundled episodes and on crafted bad ones.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn tvcache(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_tvcache"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("binary runs")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tvcache-run-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs `method` at `retention` on the reach episodes and returns the JSON report.
+fn report(method: &str, retention: &str, name: &str) -> Value {
+    let json = scratch(name).join("report.json");
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--method",
+        method,
+        "--retention",
+        retention,
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
+}
+
+/// The deterministic part of a report: per-task proxies, retention and FLOPs, and per-step
+/// effective retention, FLOPs and set sizes.
+fn deterministic(r: &Value) -> String {
+    let mut out = String::new();
+    let s = &r["summary"];
+    for t in s["tasks"].as_array().unwrap().iter().chain([&s["overall"]]) {
+        out += &format!(
+            "{} eps={} queries={} success={:.2} fidelity={:.2} l1_expert={:.4} l1_full={:.4} eff_ret={:.4} gflops={:.4} conv={:.4} reuse={:.2} forced={}\n",
+            t["task"].as_str().unwrap(),
+            t["episodes"],
+            t["queries"],
+            t["success_proxy"].as_f64().unwrap(),
+            t["fidelity"].as_f64().unwrap(),
+            t["l1_expert"].as_f64().unwrap(),
+            t["l1_full"].as_f64().unwrap(),
+            t["effective_retention"].as_f64().unwrap(),
+            t["gflops"].as_f64().unwrap(),
+            t["gflops_convention"].as_f64().unwrap(),
+            t["mean_reuse"].as_f64().unwrap(),
+            t["forced"],
+        );
+    }
+    for ep in r["episodes"].as_array().unwrap() {
+        out += &format!(
+            "{}\n",
+            Path::new(ep["dir"].as_str().unwrap())
+                .file_name()
+                .unwrap()
+                .to_string_lossy()
+        );
+        for st in ep["steps"].as_array().unwrap() {
+            out += &format!(
+                "  t={} flops={} eff_ret={:.4} sets={} layers={} match={}/{}/{}\n",
+                st["t"],
+                st["flops"],
+                st["effective_retention"].as_f64().unwrap(),
+                st["sets"],
+                st["reuse_layers"],
+                st["match_expert"],
+                st["match_full"],
+                st["executed"]
+            );
+        }
+    }
+    out
+}
+
+#[test]
+fn tvcache_at_one_eighth_is_cheaper_than_vanilla_and_deterministic() {
+    let vanilla = report("vanilla", "1", "vanilla");
+    let tv = report("tvcache", "0.125", "tv");
+    let again = report("tvcache", "0.125", "tv-again");
+    let (v, t) = (&vanilla["summary"]["overall"], &tv["summary"]["overall"]);
+    assert!(
+        t["gflops"].as_f64().unwrap() < v["gflops"].as_f64().unwrap(),
+        "FLOPs must drop"
+    );
+    assert!(t["gflops_convention"].as_f64().unwrap() < v["gflops_convention"].as_f64().unwrap());
+    assert_eq!(v["effective_retention"].as_f64().unwrap(), 1.0);
+    let eff = t["effective_retention"].as_f64().unwrap();
+    assert!(eff > 0.0 && eff < 1.0, "effective retention {eff}");
+    assert_eq!(
+        v["fidelity"].as_f64().unwrap(),
+        100.0,
+        "vanilla is its own reference"
+    );
+    assert_eq!(deterministic(&tv), deterministic(&again), "two runs differ");
+    assert_eq!(tv["config"]["method"], "tvcache");
+    insta::assert_snapshot!("vanilla_reach", deterministic(&vanilla));
+    insta::assert_snapshot!("tvcache_0125_reach", deterministic(&tv));
+}
+
+#[test]
+fn vla_cache_runs_and_reports_routing() {
+    let r = report("vla-cache", "0.25", "vla");
+    let timing = &r["summary"]["timing"];
+    assert_eq!(timing["routing_ms"].as_array().unwrap().len(), 6);
+    assert!(timing["control_hz"].as_f64().unwrap() > 0.0);
+    insta::assert_snapshot!("vla_cache_025_reach", deterministic(&r));
+}
+
+/// Copies the first reach episode into a fresh dataset and lets `damage` break it.
+fn broken(name: &str, damage: impl FnOnce(&Path)) -> PathBuf {
+    let data = scratch(name);
+    let ep = data.join("ep");
+    std::fs::create_dir_all(&ep).unwrap();
+    for entry in std::fs::read_dir(root().join("fixtures/episodes/reach/ep_100")).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), ep.join(entry.file_name())).unwrap();
+    }
+    damage(&ep);
+    data
+}
+
+fn edit_json(ep: &Path, f: impl FnOnce(&mut Value)) {
+    let path = ep.join("episode.json");
+    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    f(&mut v);
+    std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
+}
+
+fn check_rejected(data: &Path, needles: &[&str]) {
+    let out = data.join("out.json");
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        data.to_str().unwrap(),
+        "--method",
+        "tvcache",
+        "--json",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    for n in needles {
+        assert!(err.contains(n), "{n:?} not in {err}");
+    }
+    assert!(!out.exists(), "no output file on error");
+    assert!(o.stdout.is_empty(), "no report on error");
+}
+
+#[test]
+fn every_validation_error_is_one_line_and_writes_nothing() {
+    check_rejected(
+        &broken("missing", |ep| {
+            edit_json(ep, |v| {
+                drop(v.as_object_mut().unwrap().remove("instruction"))
+            })
+        }),
+        &["episode.json", "instruction"],
+    );
+    check_rejected(
+        &broken("nan", |ep| {
+            edit_json(ep, |v| v["actions"][2][1] = Value::from("NaN"))
+        }),
+        &["episode.json", "actions", "NaN"],
+    );
+    check_rejected(
+        &broken("empty", |ep| {
+            edit_json(ep, |v| v["actions"] = Value::Array(vec![]))
+        }),
+        &["actions", "empty"],
+    );
+    check_rejected(
+        &broken("length", |ep| {
+            edit_json(ep, |v| {
+                v["actions"]
+                    .as_array_mut()
+                    .unwrap()
+                    .push(Value::from(vec![0.0; 4]));
+                v["proprio"]
+                    .as_array_mut()
+                    .unwrap()
+                    .push(Value::from(vec![0.0; 4]));
+            })
+        }),
+        &["actions", "frame_014.png"],
+    );
+    check_rejected(
+        &broken("missing-frame", |ep| {
+            std::fs::remove_file(ep.join("frame_005.png")).unwrap()
+        }),
+        &["frame_005.png"],
+    );
+    check_rejected(
+        &broken("truncated", |ep| {
+            let p = ep.join("frame_003.png");
+            let bytes = std::fs::read(&p).unwrap();
+            std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+        }),
+        &["frame_003.png", "truncated or corrupt"],
+    );
+    check_rejected(
+        &broken("size", |ep| {
+            // A frame of another episode size: the first frame of a 224×224 episode, declared 112×112.
+            edit_json(ep, |v| v["image_size"] = Value::from(vec![112, 112]));
+        }),
+        &["frame_000.png", "224"],
+    );
+    check_rejected(
+        &broken("fps", |ep| edit_json(ep, |v| v["fps"] = Value::from(-1))),
+        &["fps", "-1"],
+    );
+}
+
+#[test]
+fn frames_that_do_not_fit_the_model_are_rejected() {
+    // A valid episode whose action width differs from the model's.
+    let data = broken("width", |ep| {
+        edit_json(ep, |v| {
+            for row in v["actions"].as_array_mut().unwrap() {
+                row.as_array_mut().unwrap().push(Value::from(0.0));
+            }
+        })
+    });
+    check_rejected(&data, &["episode.json", "actions", "5 dimensions", "4"]);
+}
+
+#[test]
+fn bad_flags_name_their_value() {
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--method",
+        "fastest",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("fastest") && stderr(&o).contains("tvcache"),
+        "{}",
+        stderr(&o)
+    );
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--retention",
+        "1.5",
+    ]);
+    assert!(
+        stderr(&o).contains("--retention") && stderr(&o).contains("1.5"),
+        "{}",
+        stderr(&o)
+    );
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--model",
+        "no/model",
+    ]);
+    assert!(stderr(&o).contains("no/model"), "{}", stderr(&o));
+    let o = tvcache(&["run", "--episodes", "no/such/data"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("no/such/data"), "{}", stderr(&o));
+}
