@@ -6,31 +6,11 @@ use std::collections::BTreeMap;
 
 use tvcache_model::flops::exact_layer_flops;
 use tvcache_model::{Device, Init, Llama, LlamaConfig, NoProbe, Tensor, TensorData};
-use tvcache_types::{Plan, TokenLayout};
+use tvcache_types::Plan;
 
-fn config() -> LlamaConfig {
-    LlamaConfig {
-        hidden: 32,
-        intermediate: 48,
-        layers: 4,
-        heads: 4,
-        kv_heads: 2,
-        head_dim: 8,
-        rms_eps: 1e-5,
-        rope_theta: 10_000.0,
-        max_positions: 64,
-        attention_bias: false,
-        mlp_bias: false,
-    }
-}
+mod common;
 
-const LAYOUT: TokenLayout = TokenLayout {
-    bos: 1,
-    visual: 12,
-    text: 5,
-    proprio: 1,
-    action: 3,
-};
+use common::{LAYOUT, config};
 
 fn device() -> Device {
     Device::flex()

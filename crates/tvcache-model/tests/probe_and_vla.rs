@@ -3,34 +3,14 @@
 #![allow(clippy::unwrap_used)]
 
 use tvcache_model::{
-    CaptureRequest, Device, Init, LayerAttention, Llama, LlamaConfig, ModelError, NoProbe,
-    Observation, Probe, Tensor, TensorData, Tokenizer, Vla, VlaConfig,
+    CaptureRequest, Device, Init, LayerAttention, Llama, ModelError, NoProbe, Observation, Probe,
+    Tensor, TensorData, Tokenizer, Vla, VlaConfig,
 };
-use tvcache_types::{Plan, TokenLayout, VisualGrid};
+use tvcache_types::{Plan, VisualGrid};
 
-fn cfg() -> LlamaConfig {
-    LlamaConfig {
-        hidden: 32,
-        intermediate: 48,
-        layers: 4,
-        heads: 4,
-        kv_heads: 2,
-        head_dim: 8,
-        rms_eps: 1e-5,
-        rope_theta: 10_000.0,
-        max_positions: 64,
-        attention_bias: false,
-        mlp_bias: false,
-    }
-}
+mod common;
 
-const LAYOUT: TokenLayout = TokenLayout {
-    bos: 1,
-    visual: 12,
-    text: 5,
-    proprio: 1,
-    action: 3,
-};
+use common::{LAYOUT, config};
 
 fn embeds() -> Tensor<2> {
     let v = Init::new(3).normals(LAYOUT.len() * 32, 1.0);
@@ -80,7 +60,7 @@ fn all_requests() -> CaptureRequest {
 
 #[test]
 fn captured_slices_agree_with_each_other() {
-    let m = Llama::random(cfg(), &mut Init::new(1), &Device::flex());
+    let m = Llama::random(config(), &mut Init::new(1), &Device::flex());
     let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
     let mut plan = Plan::compute_all(4, 12);
     plan.set_drop_from(4, 0).unwrap();
@@ -116,7 +96,7 @@ fn captured_slices_agree_with_each_other() {
 
 #[test]
 fn captured_attention_is_the_same_under_reuse_of_the_same_input() {
-    let m = Llama::random(cfg(), &mut Init::new(1), &Device::flex());
+    let m = Llama::random(config(), &mut Init::new(1), &Device::flex());
     let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
     let request = CaptureRequest {
         head_mean: true,
@@ -158,7 +138,7 @@ fn captured_attention_is_the_same_under_reuse_of_the_same_input() {
 
 #[test]
 fn a_hook_that_drops_equals_the_same_drops_planned_ahead() {
-    let m = Llama::random(cfg(), &mut Init::new(1), &Device::flex());
+    let m = Llama::random(config(), &mut Init::new(1), &Device::flex());
     let request = CaptureRequest {
         action_mean: true,
         ..CaptureRequest::NONE
@@ -201,7 +181,7 @@ fn a_hook_that_drops_equals_the_same_drops_planned_ahead() {
 
 fn vla() -> Vla {
     let grid = VisualGrid::new(2, 3, 4, 2).unwrap();
-    let config = VlaConfig {
+    let vla_config = VlaConfig {
         grid,
         action_dim: 3,
         chunk: 2,
@@ -210,7 +190,7 @@ fn vla() -> Vla {
         gripper_dim: None,
     };
     let tok = Tokenizer::from_instructions(["push the block"]);
-    Vla::random(cfg(), config, tok, 5, &Device::flex())
+    Vla::random(config(), vla_config, tok, 5, &Device::flex())
 }
 
 fn frames(seed: u8) -> Vec<Vec<u8>> {
