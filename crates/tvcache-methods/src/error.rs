@@ -72,6 +72,103 @@ pub enum MethodsError {
         /// `N_L`.
         layers: usize,
     },
+    /// A FastV layer `K` outside `1..N_L`: it ranks with layer `K − 1` and drops from layer `K`.
+    #[error(
+        "FastV layer {layer} must lie in 1..{layers} (it ranks with layer K − 1 and drops from layer K)"
+    )]
+    FastVLayer {
+        /// The rejected `K`.
+        layer: usize,
+        /// `N_L`.
+        layers: usize,
+    },
+    /// A model too shallow for a pruning method to rank at one layer and drop at a deeper one.
+    #[error(
+        "model depth `layers` = {layers} is too shallow for {method}, which needs at least {needed} layers"
+    )]
+    PruningDepth {
+        /// The pruning method.
+        method: &'static str,
+        /// `N_L`.
+        layers: usize,
+        /// The least depth the method runs on.
+        needed: usize,
+    },
+    /// SparseVLM pruning layers that are empty, not strictly ascending or not below their
+    /// reference depth.
+    #[error(
+        "SparseVLM pruning layers {layers:?} must be non-empty, strictly ascending and below the reference depth {reference_depth}"
+    )]
+    SparseVlmLayers {
+        /// The rejected layers.
+        layers: Vec<usize>,
+        /// The depth they were given for.
+        reference_depth: usize,
+    },
+    /// A SparseVLM decision asked for at a layer that does not prune.
+    #[error("layer {layer} is not one of SparseVLM's pruning layers {prune_layers:?}")]
+    NotPruningLayer {
+        /// The rejected layer.
+        layer: usize,
+        /// The pruning layers at this depth.
+        prune_layers: Vec<usize>,
+    },
+    /// A pruning method built for no visual token.
+    #[error("{method} needs at least one visual token, got 0")]
+    ZeroVisual {
+        /// The pruning method.
+        method: &'static str,
+    },
+    /// A number of visual tokens to keep outside `1..=L_v`.
+    #[error("`keep` = {keep} must lie in 1..={visual} (the visual tokens)")]
+    KeepCount {
+        /// The rejected count.
+        keep: usize,
+        /// `L_v`.
+        visual: usize,
+    },
+    /// A pruning input without a row or without a column.
+    #[error("`{input}` has shape [{rows}, {cols}]; it needs at least one row and one column")]
+    PruningShape {
+        /// The input's name.
+        input: &'static str,
+        /// Its rows.
+        rows: usize,
+        /// Its columns.
+        cols: usize,
+    },
+    /// A pruning input (attention block or token set) over another number of visual tokens.
+    #[error("`{input}` covers {vision} visual tokens, expected {expected}")]
+    PruningVision {
+        /// The input's name.
+        input: &'static str,
+        /// The visual tokens it covers.
+        vision: usize,
+        /// `L_v`.
+        expected: usize,
+    },
+    /// An attention weight handed to a pruning method that is not finite and non-negative.
+    #[error("`{input}`[{row}, {col}] = {value} is not a finite non-negative attention weight")]
+    PruningAttention {
+        /// The input's name.
+        input: &'static str,
+        /// The row (query token) of the weight.
+        row: usize,
+        /// The column (visual token) of the weight.
+        col: usize,
+        /// The offending value.
+        value: f32,
+    },
+    /// A visual embedding with a value that is not finite.
+    #[error("`embeddings`[{token}, {dim}] = {value} is not finite")]
+    EmbeddingValue {
+        /// The visual token.
+        token: usize,
+        /// The embedding dimension.
+        dim: usize,
+        /// The offending value.
+        value: f32,
+    },
     /// Patch similarity or `P_static` was rejected.
     #[error(transparent)]
     Similarity(#[from] SimilarityError),

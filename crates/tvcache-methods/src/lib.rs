@@ -21,28 +21,40 @@
 //! [`RoutingStats`]. A step without a previous step, or whose attention was not captured,
 //! computes everything.
 //!
+//! It also holds the decision functions of the pruning baselines of the paper's Table I
+//! ([`FastV`], [`SparseVlm`], [`divprune`]): pure functions over the captured attention or the
+//! visual embeddings that return the tokens to drop, written into a plan by [`apply_drops`].
+//!
 //! The crate decides plans and never executes them: it knows nothing about burn, tensors or the
-//! cache store, and adds no formula of its own beyond the relevance-layer scaling.
+//! cache store.
 #![deny(missing_docs)]
 
 mod config;
+mod divprune;
 mod error;
+mod fastv;
 #[cfg(test)]
 mod fixture;
 mod method;
 mod needs;
 mod previous_step;
+mod pruning;
 mod relevance_layer;
 mod routed;
 mod router;
+mod sparsevlm;
 mod timings;
 
 pub use config::RouterConfig;
+pub use divprune::{DIVPRUNE_EPS, divprune, divprune_order};
 pub use error::MethodsError;
+pub use fastv::{FASTV_LAYER, FastV, fastv_scores};
 pub use method::{Method, Relevance, ReuseOrder, Schedule};
 pub use needs::Needs;
 pub use previous_step::PreviousStep;
+pub use pruning::apply_drops;
 pub use relevance_layer::{RelevanceLayer, VLA_CACHE_RELEVANCE_DEPTH, VLA_CACHE_RELEVANCE_LAYER};
 pub use routed::{Outcome, Routed, RoutingStats};
 pub use router::Router;
+pub use sparsevlm::{SPARSEVLM_DEPTH, SPARSEVLM_LAYERS, SparseVlm, scaled_prune_layers};
 pub use timings::RoutingTimings;
