@@ -2,12 +2,19 @@
 
 mod backbone;
 mod capture;
+mod export;
 mod flops;
 mod init_model;
+mod merge;
 mod progress;
 mod proxy;
 mod replay;
+mod results;
 mod run;
+mod session;
+mod summary;
+mod sweep;
+mod tables;
 
 use std::process::ExitCode;
 
@@ -30,6 +37,10 @@ enum Command {
     Flops(flops::FlopsArgs),
     /// Replay recorded episodes through a caching method and report proxies, FLOPs and latency.
     Run(run::RunArgs),
+    /// Every method at every retention over a dataset: resumable, shardable, with result tables.
+    Sweep(sweep::SweepArgs),
+    /// Join the results of sweep shards into one and write its tables.
+    Merge(merge::MergeArgs),
     /// Write a randomly initialised policy shaped for a dataset.
     InitModel(init_model::InitModelArgs),
 }
@@ -47,6 +58,8 @@ fn main() -> ExitCode {
         Command::Backbone(cmd) => backbone::run(cmd),
         Command::Flops(args) => flops::run(&args),
         Command::Run(args) => run::run(&args),
+        Command::Sweep(args) => sweep::run(&args),
+        Command::Merge(args) => merge::run(&args),
         Command::InitModel(args) => init_model::run(&args),
     };
     match result {

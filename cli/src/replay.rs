@@ -2,7 +2,9 @@
 //!
 //! One [`Replayer`] serves a whole run: the model, the router and the two caches (the method's
 //! and the full-token reference's) are built once and reset at every episode start, so nothing
-//! grows with episode length but the per-step records themselves.
+//! grows with episode length but the per-step records themselves. The full-token reference is
+//! the same for every method and retention, so a sweep computes it once
+//! ([`Replayer::reference`]) and hands it to every replay instead of recomputing it.
 
 use std::time::Instant;
 
@@ -13,7 +15,7 @@ use tvcache_episodes::Episode;
 use tvcache_methods::{PreviousStep, Router};
 use tvcache_model::{Device, KvCache, NoProbe, Observation, Vla};
 use tvcache_similarity::Frame;
-use tvcache_types::{Plan, TextVisionAttention};
+use tvcache_types::{Fate, Plan, TextVisionAttention};
 
 use crate::capture::{CaptureProbe, Captured};
 use crate::proxy::{MatchRule, matches, normalized_l1};
@@ -38,6 +40,10 @@ pub struct StepRecord {
     pub sets: [usize; 3],
     /// Reuse layers the schedule chose (TVCache) or applied (VLA-Cache).
     pub reuse_layers: Vec<usize>,
+    /// Visual tokens reused at each layer, as executed.
+    pub reused_per_layer: Vec<usize>,
+    /// Visual tokens dropped at each layer (token pruning; caching methods drop none).
+    pub dropped_per_layer: Vec<usize>,
     /// Reuses the cache refused (missing or stale entries).
     pub forced: usize,
     /// Actions executed from this query's chunk.
@@ -62,6 +68,9 @@ pub struct EpisodeRecord {
     /// One record per query.
     pub steps: Vec<StepRecord>,
 }
+
+/// One query's predicted action chunk, `[chunk][A]`.
+pub type Chunk = Vec<Vec<f32>>;
 
 /// Replays episodes through one method.
 pub struct Replayer<'m> {
@@ -101,16 +110,75 @@ impl<'m> Replayer<'m> {
         })
     }
 
-    /// Replays one episode; `ranges` are the expert action ranges of its task.
+    /// The full-token model's chunk at every query of `ep`, on the reference cache; `on_step`
+    /// runs after every query.
+    pub fn reference(&mut self, ep: &Episode, mut on_step: impl FnMut()) -> Result<Vec<Chunk>> {
+        let cfg = self.model.config();
+        let (layers, visual) = (self.model.backbone.config().layers, cfg.grid.num_tokens());
+        self.reference.reset();
+        let prompt = self.model.encode(&ep.instruction);
+        let mut chunks = Vec::with_capacity(ep.len().div_ceil(self.query_every));
+        for t in (0..ep.len()).step_by(self.query_every) {
+            let frames = self.frames(ep, t)?;
+            let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
+            let obs = self.observation(ep, t, &refs, &prompt);
+            let mut all = Plan::compute_all(layers, visual);
+            let out = self
+                .model
+                .step(&obs, &mut all, &mut self.reference, &mut NoProbe)?;
+            chunks.push(out.actions);
+            on_step();
+        }
+        Ok(chunks)
+    }
+
+    /// Every camera's frame `t` of `ep`.
+    fn frames(&self, ep: &Episode, t: usize) -> Result<Vec<Vec<u8>>> {
+        let cameras = self.model.config().grid.cameras();
+        Ok((0..cameras)
+            .map(|c| ep.load_frame(t, c))
+            .collect::<Result<_, _>>()?)
+    }
+
+    /// The model's input at frame `t` of `ep`.
+    fn observation<'a>(
+        &self,
+        ep: &'a Episode,
+        t: usize,
+        frames: &'a [&'a [u8]],
+        prompt: &'a [usize],
+    ) -> Observation<'a> {
+        let proprio = ep
+            .proprio
+            .as_ref()
+            .map(|p| p[t].as_slice())
+            .filter(|_| self.model.config().proprio_dim > 0);
+        Observation {
+            frames,
+            prompt,
+            proprio,
+        }
+    }
+
+    /// Replays one episode; `ranges` are the expert action ranges of its task. `reference`, if
+    /// given, holds the full-token chunk of every query ([`Replayer::reference`]); otherwise
+    /// the full-token model runs beside the method at every query.
     pub fn episode(
         &mut self,
         ep: &Episode,
         ranges: &[f64],
+        reference: Option<&[Chunk]>,
         mut on_step: impl FnMut(),
     ) -> Result<EpisodeRecord> {
         let cfg = self.model.config();
-        let cameras = cfg.grid.cameras();
         let (h, w) = cfg.grid.image_size();
+        let queries = ep.len().div_ceil(self.query_every);
+        if let Some(r) = reference.filter(|r| r.len() != queries) {
+            bail!(
+                "the reference holds {} chunks for {queries} queries",
+                r.len()
+            );
+        }
         self.cache.reset();
         self.reference.reset();
         let prompt = self.model.encode(&ep.instruction);
@@ -118,11 +186,9 @@ impl<'m> Replayer<'m> {
         let visual = cfg.grid.num_tokens();
         let vanilla = self.router.needs().is_nothing();
         let mut previous: Option<(Vec<Vec<u8>>, Captured)> = None;
-        let mut steps = Vec::new();
-        for t in (0..ep.len()).step_by(self.query_every) {
-            let frames: Vec<Vec<u8>> = (0..cameras)
-                .map(|c| ep.load_frame(t, c))
-                .collect::<Result<_, _>>()?;
+        let mut steps = Vec::with_capacity(queries);
+        for (q, t) in (0..ep.len()).step_by(self.query_every).enumerate() {
+            let frames = self.frames(ep, t)?;
             let current: Vec<Frame<'_>> = frames
                 .iter()
                 .map(|f| Frame::new(h, w, f))
@@ -154,16 +220,7 @@ impl<'m> Replayer<'m> {
                 }
             };
             let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
-            let proprio = ep
-                .proprio
-                .as_ref()
-                .map(|p| p[t].as_slice())
-                .filter(|_| cfg.proprio_dim > 0);
-            let obs = Observation {
-                frames: &refs,
-                prompt: &prompt,
-                proprio,
-            };
+            let obs = self.observation(ep, t, &refs, &prompt);
             let mut plan: Plan = routed.plan;
             let mut probe = CaptureProbe::new(self.router.needs());
             let start = Instant::now();
@@ -171,13 +228,15 @@ impl<'m> Replayer<'m> {
                 .model
                 .step(&obs, &mut plan, &mut self.cache, &mut probe)?;
             let model_ms = start.elapsed().as_secs_f64() * 1e3;
-            let full_actions = if vanilla {
-                out.actions.clone()
-            } else {
-                let mut all = Plan::compute_all(layers, visual);
-                self.model
-                    .step(&obs, &mut all, &mut self.reference, &mut NoProbe)?
-                    .actions
+            let full_actions = match reference {
+                _ if vanilla => out.actions.clone(),
+                Some(chunks) => chunks[q].clone(),
+                None => {
+                    let mut all = Plan::compute_all(layers, visual);
+                    self.model
+                        .step(&obs, &mut all, &mut self.reference, &mut NoProbe)?
+                        .actions
+                }
             };
             let executed = self.query_every.min(ep.len() - t);
             let mut rec = StepRecord {
@@ -196,6 +255,12 @@ impl<'m> Replayer<'m> {
                     routed.stats.reuse_count(),
                 ],
                 reuse_layers: routed.stats.reuse_layers.clone(),
+                reused_per_layer: (0..layers)
+                    .map(|l| plan.counts(l)[Fate::Reuse as usize])
+                    .collect(),
+                dropped_per_layer: (0..layers)
+                    .map(|l| plan.counts(l)[Fate::Drop as usize])
+                    .collect(),
                 forced: out.planned.enforced.forced(),
                 executed,
                 match_expert: 0,

@@ -1,39 +1,29 @@
-//! Developer tasks: `cargo xtask ci` runs what `.ci/run` runs.
+//! `cargo xtask ci` | `cargo xtask reproduce [--check]`.
 
-use std::process::Command;
+use std::path::Path;
+use std::process::ExitCode;
 
-use anyhow::{Context, Result, bail};
-
-fn cargo(args: &[&str]) -> Result<()> {
-    let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_owned()))
-        .args(args)
-        .status()
-        .with_context(|| format!("running cargo {}", args.join(" ")))?;
-    if !status.success() {
-        bail!("cargo {} failed ({status})", args.join(" "));
-    }
-    Ok(())
-}
-
-fn main() -> Result<()> {
+fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    match args.first().map(String::as_str) {
-        Some("ci") => {
-            cargo(&["fmt", "--all", "--", "--check"])?;
-            cargo(&[
-                "clippy",
-                "--workspace",
-                "--all-targets",
-                "--release",
-                "--",
-                "-D",
-                "warnings",
-            ])?;
-            cargo(&["test", "--workspace", "--release"])
-        }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    // The workspace root: xtask lives one level below it.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap_or(Path::new("."));
+    let result = match args.as_slice() {
+        ["ci"] => xtask::ci(root),
+        ["reproduce"] => xtask::reproduce(root, false),
+        ["reproduce", "--check"] => xtask::reproduce(root, true),
         _ => {
-            eprintln!("usage: cargo xtask ci");
-            std::process::exit(2);
+            eprintln!("usage: cargo xtask ci | cargo xtask reproduce [--check]");
+            return ExitCode::from(2);
+        }
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
         }
     }
 }

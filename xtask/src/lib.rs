@@ -1,0 +1,23 @@
+//! Developer tasks behind `cargo xtask`, as a library so tests can run their logic.
+//!
+//! - `ci`: what `.ci/run` runs (format check, clippy, the README's test command).
+//! - `reproduce [--check]`: runs `tvcache sweep` on the bundled fixtures with the bundled model
+//!   into a scratch directory, adds the OpenVLA-OFT FLOPs table (`tvcache flops`), and replaces
+//!   `docs/results/` with the result — or, with `--check`, compares the deterministic files
+//!   byte for byte with `docs/results/` and fails on the first difference ([`check_generated`]).
+//!   Timing files (names ending in `_timing`) are regenerated but never checked.
+//!
+//! xtask runs the `tvcache` binary through `cargo run` and depends on no workspace crate, so
+//! building it never builds burn.
+
+#![deny(missing_docs)]
+
+mod cargo;
+mod drift;
+mod flops_table;
+mod reproduce;
+
+pub use cargo::{cargo, cargo_stdout};
+pub use drift::{check_generated, is_timing};
+pub use flops_table::{MARKER, flops_tables, scaled_counts, schedule_spec};
+pub use reproduce::{ci, reproduce};
