@@ -5,8 +5,12 @@
 //! grows with episode length but the per-step records themselves. The full-token reference is
 //! the same for every method and retention, so a sweep computes it once
 //! ([`Replayer::reference`]) and hands it to every replay instead of recomputing it.
+//!
+//! A pruning baseline's router computes everything; its decisions run inside the step
+//! ([`Pruner`]): DivPrune's before the backbone, FastV's and SparseVLM's after the layers they
+//! rank with. Their cost is routing, not model time ([`StepRecord::routing_ms`]).
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use ndarray::ArrayView2;
@@ -17,7 +21,7 @@ use tvcache_model::{Device, KvCache, NoProbe, Observation, Vla};
 use tvcache_similarity::Frame;
 use tvcache_types::{Fate, Plan, TextVisionAttention};
 
-use crate::capture::{CaptureProbe, Captured};
+use crate::capture::{CaptureProbe, Captured, Pruner};
 use crate::proxy::{MatchRule, matches, normalized_l1};
 
 /// Everything measured at one query of the policy.
@@ -25,10 +29,13 @@ use crate::proxy::{MatchRule, matches, normalized_l1};
 pub struct StepRecord {
     /// Frame index of the query.
     pub t: usize,
-    /// Model latency (embedding, planned forward, action head), ms.
+    /// Model latency (embedding, planned forward, action head), ms, without the pruning
+    /// decisions made inside the step.
     pub model_ms: f64,
     /// Routing latency by component, ms: patch similarity, head filtering, token selection,
-    /// reuse-layer selection, bookkeeping, total.
+    /// reuse-layer selection, bookkeeping, total. A pruning baseline's decisions (DivPrune's
+    /// before the backbone, FastV's and SparseVLM's inside the forward) count as token
+    /// selection, and in the total.
     pub routing_ms: [f64; 6],
     /// Exact FLOPs executed.
     pub flops: u64,
@@ -76,6 +83,7 @@ pub type Chunk = Vec<Vec<f32>>;
 pub struct Replayer<'m> {
     model: &'m Vla,
     router: Router,
+    pruner: Option<Pruner>,
     cache: KvCache,
     reference: KvCache,
     rule: MatchRule,
@@ -92,6 +100,12 @@ impl<'m> Replayer<'m> {
         device: &Device,
     ) -> Result<Self> {
         let visual = model.config().grid.num_tokens();
+        let pruner = Pruner::new(
+            router.method(),
+            model.backbone.config().layers,
+            visual,
+            router.retention(),
+        )?;
         let cache = model.backbone.new_cache(visual, None, device)?;
         let reference = model.backbone.new_cache(visual, None, device)?;
         if query_every == 0 || query_every > model.config().chunk {
@@ -103,6 +117,7 @@ impl<'m> Replayer<'m> {
         Ok(Replayer {
             model,
             router,
+            pruner,
             cache,
             reference,
             rule,
@@ -184,7 +199,7 @@ impl<'m> Replayer<'m> {
         let prompt = self.model.encode(&ep.instruction);
         let layers = self.model.backbone.config().layers;
         let visual = cfg.grid.num_tokens();
-        let vanilla = self.router.needs().is_nothing();
+        let vanilla = self.router.method().is_full_token();
         let mut previous: Option<(Vec<Vec<u8>>, Captured)> = None;
         let mut steps = Vec::with_capacity(queries);
         for (q, t) in (0..ep.len()).step_by(self.query_every).enumerate() {
@@ -222,12 +237,31 @@ impl<'m> Replayer<'m> {
             let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
             let obs = self.observation(ep, t, &refs, &prompt);
             let mut plan: Plan = routed.plan;
-            let mut probe = CaptureProbe::new(self.router.needs());
+            let mut probe = CaptureProbe::new(self.router.needs(), self.pruner.as_ref());
+            let mut before = Duration::ZERO;
             let start = Instant::now();
-            let out = self
-                .model
-                .step(&obs, &mut plan, &mut self.cache, &mut probe)?;
-            let model_ms = start.elapsed().as_secs_f64() * 1e3;
+            let out = match &self.pruner {
+                Some(pruner @ Pruner::DivPrune { .. }) => self.model.step_prepared(
+                    &obs,
+                    &mut plan,
+                    &mut self.cache,
+                    &mut probe,
+                    &mut |rows: &[f32], d: usize, plan: &mut Plan| {
+                        let clock = Instant::now();
+                        pruner.before_backbone(rows, d, plan)?;
+                        before += clock.elapsed();
+                        Ok(())
+                    },
+                )?,
+                _ => self
+                    .model
+                    .step(&obs, &mut plan, &mut self.cache, &mut probe)?,
+            };
+            let decisions = before + probe.decision_time;
+            let model_ms = start.elapsed().saturating_sub(decisions).as_secs_f64() * 1e3;
+            let mut timings = routed.timings;
+            timings.token_selection += decisions;
+            timings.total += decisions;
             let full_actions = match reference {
                 _ if vanilla => out.actions.clone(),
                 Some(chunks) => chunks[q].clone(),
@@ -242,10 +276,7 @@ impl<'m> Replayer<'m> {
             let mut rec = StepRecord {
                 t,
                 model_ms,
-                routing_ms: routed
-                    .timings
-                    .components()
-                    .map(|(_, d)| d.as_secs_f64() * 1e3),
+                routing_ms: timings.components().map(|(_, d)| d.as_secs_f64() * 1e3),
                 flops: out.flops.total(),
                 flops_convention: out.flops.convention_total(),
                 effective_retention: plan.effective_retention(),

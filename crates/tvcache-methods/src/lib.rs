@@ -49,7 +49,7 @@ pub use config::RouterConfig;
 pub use divprune::{DIVPRUNE_EPS, divprune, divprune_order};
 pub use error::MethodsError;
 pub use fastv::{FASTV_LAYER, FastV, fastv_scores};
-pub use method::{Method, Relevance, ReuseOrder, Schedule};
+pub use method::{Method, Pruning, Relevance, ReuseOrder, Schedule};
 pub use needs::Needs;
 pub use previous_step::PreviousStep;
 pub use pruning::apply_drops;

@@ -21,6 +21,31 @@ pub enum Method {
     VlaCacheHead,
     /// VLA-Cache with TVCache's reuse-layer selection (layer side swapped).
     VlaCacheLayer,
+    /// FastV: drops the visual tokens least attended by the action queries at layer `K − 1`
+    /// from layer `K` on (a pruning baseline of Table I).
+    FastV,
+    /// SparseVLM: drops visual tokens at its pruning layers by text-rater attention (a pruning
+    /// baseline of Table I).
+    SparseVlm,
+    /// DivPrune: keeps a max–min diverse subset of the visual embeddings before the first layer
+    /// (a pruning baseline of Table I).
+    DivPrune,
+}
+
+/// How a pruning baseline decides which visual tokens to drop ([`Method::pruning`]).
+///
+/// The router computes everything for these methods; the model's forward applies the
+/// decision ([`crate::FastV`], [`crate::SparseVlm`], [`crate::divprune`]) with
+/// [`crate::apply_drops`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Pruning {
+    /// [`crate::FastV::decide`] on layer `K − 1`'s action→vision head mean, drops from `K`.
+    FastV,
+    /// [`crate::SparseVlm::decide`] on each pruning layer's text→vision head mean, drops from
+    /// the next layer.
+    SparseVlm,
+    /// [`crate::divprune`] on the visual embeddings before the backbone, drops from layer 0.
+    DivPrune,
 }
 
 /// Which attention heads rank the visual tokens by task relevance (the token side).
@@ -54,12 +79,15 @@ pub enum ReuseOrder {
 
 impl Method {
     /// Every method, in the order reports list them.
-    pub const ALL: [Method; 5] = [
+    pub const ALL: [Method; 8] = [
         Method::Vanilla,
         Method::VlaCache,
         Method::TvCache,
         Method::VlaCacheHead,
         Method::VlaCacheLayer,
+        Method::FastV,
+        Method::SparseVlm,
+        Method::DivPrune,
     ];
 
     /// The CLI name.
@@ -70,18 +98,42 @@ impl Method {
             Method::TvCache => "tvcache",
             Method::VlaCacheHead => "vla-cache+head",
             Method::VlaCacheLayer => "vla-cache+layer",
+            Method::FastV => "fastv",
+            Method::SparseVlm => "sparsevlm",
+            Method::DivPrune => "divprune",
         }
     }
 
-    /// The token side and the layer side, or `None` for [`Method::Vanilla`], which routes nothing.
+    /// The token side and the layer side, or `None` for [`Method::Vanilla`] and the pruning
+    /// baselines, which route nothing (the router returns the compute-all plan).
     pub fn mechanisms(self) -> Option<(Relevance, Schedule)> {
         match self {
-            Method::Vanilla => None,
+            Method::Vanilla | Method::FastV | Method::SparseVlm | Method::DivPrune => None,
             Method::VlaCache => Some((Relevance::AllHeads, Schedule::VlaCache)),
             Method::TvCache => Some((Relevance::FilteredHeads, Schedule::TvCache)),
             Method::VlaCacheHead => Some((Relevance::FilteredHeads, Schedule::VlaCache)),
             Method::VlaCacheLayer => Some((Relevance::AllHeads, Schedule::TvCache)),
         }
+    }
+
+    /// How the method prunes, or `None` for the caching methods and [`Method::Vanilla`].
+    pub fn pruning(self) -> Option<Pruning> {
+        match self {
+            Method::FastV => Some(Pruning::FastV),
+            Method::SparseVlm => Some(Pruning::SparseVlm),
+            Method::DivPrune => Some(Pruning::DivPrune),
+            Method::Vanilla
+            | Method::VlaCache
+            | Method::TvCache
+            | Method::VlaCacheHead
+            | Method::VlaCacheLayer => None,
+        }
+    }
+
+    /// Whether this is the full-token reference: every token computed at every layer, neither
+    /// routed nor pruned.
+    pub fn is_full_token(self) -> bool {
+        self == Method::Vanilla
     }
 }
 
@@ -139,11 +191,23 @@ mod tests {
         check("tvcache", Ok(Method::TvCache));
         check("vla-cache+head", Ok(Method::VlaCacheHead));
         check("vla-cache+layer", Ok(Method::VlaCacheLayer));
+        check("fastv", Ok(Method::FastV));
+        check("sparsevlm", Ok(Method::SparseVlm));
+        check("divprune", Ok(Method::DivPrune));
     }
 
     #[test]
     fn unknown_names_are_typed_errors() {
-        for name in ["", "TVCache", "vla_cache", "vla-cache+", "tvcache "] {
+        for name in [
+            "",
+            "TVCache",
+            "vla_cache",
+            "vla-cache+",
+            "tvcache ",
+            "FastV",
+            "sparse-vlm",
+            "div-prune",
+        ] {
             check(
                 name,
                 Err(MethodsError::UnknownMethod {
@@ -153,6 +217,7 @@ mod tests {
         }
         let message = "x".parse::<Method>().expect_err("unknown").to_string();
         assert!(message.contains("`x`") && message.contains("vla-cache+layer"));
+        assert!(message.contains("divprune"), "{message}");
     }
 
     #[test]
@@ -181,6 +246,9 @@ mod tests {
                 Some((AllHeads, Schedule::TvCache)),
                 Some(Similarity),
             ),
+            (Method::FastV, None, None),
+            (Method::SparseVlm, None, None),
+            (Method::DivPrune, None, None),
         ];
         assert_eq!(table.map(|row| row.0), Method::ALL, "one row per method");
         for (method, mechanisms, order) in table {
@@ -190,6 +258,28 @@ mod tests {
                 order,
                 "{method}"
             );
+        }
+    }
+
+    #[test]
+    fn only_the_baselines_prune_and_only_vanilla_is_the_reference() {
+        let table = [
+            (Method::Vanilla, None, true),
+            (Method::VlaCache, None, false),
+            (Method::TvCache, None, false),
+            (Method::VlaCacheHead, None, false),
+            (Method::VlaCacheLayer, None, false),
+            (Method::FastV, Some(Pruning::FastV), false),
+            (Method::SparseVlm, Some(Pruning::SparseVlm), false),
+            (Method::DivPrune, Some(Pruning::DivPrune), false),
+        ];
+        assert_eq!(table.map(|row| row.0), Method::ALL, "one row per method");
+        for (method, pruning, full) in table {
+            assert_eq!(method.pruning(), pruning, "{method}");
+            assert_eq!(method.is_full_token(), full, "{method}");
+            if pruning.is_some() {
+                assert_eq!(method.mechanisms(), None, "{method} routes nothing");
+            }
         }
     }
 }

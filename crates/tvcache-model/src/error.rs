@@ -59,4 +59,13 @@ pub enum ModelError {
     /// A plan edit out of range.
     #[error(transparent)]
     Plan(#[from] tvcache_types::TypesError),
+    /// A caller's hook (a [`crate::Probe`] or a [`crate::Vla::step_prepared`] callback) failed
+    /// with its own error.
+    #[error("hook `{hook}` failed: {source}")]
+    Hook {
+        /// Which hook.
+        hook: &'static str,
+        /// The hook's error.
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }

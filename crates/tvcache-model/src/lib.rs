@@ -38,7 +38,7 @@ pub use planned::{
     full_attention_entropy,
 };
 pub use tokenizer::{PROMPT_TEMPLATE, Tokenizer, prompt, split_words};
-pub use vla::{Observation, StepOutput, Vla, VlaConfig, VlaFile, patchify};
+pub use vla::{Observation, Prepare, StepOutput, Vla, VlaConfig, VlaFile, patchify};
 pub use weights::{
     NamedTensor, TensorFile, llama_tensors, load_hf_llama, load_llama_tensors, read_hf_config,
     write_safetensors,

@@ -178,6 +178,11 @@ pub struct Vla {
     tokenizer: Tokenizer,
 }
 
+/// The callback of [`Vla::step_prepared`]: the visual rows `[L_v · d]` of the step's input
+/// embeddings (row-major, on the host), the width `d`, and the plan it may edit before the first
+/// layer.
+pub type Prepare<'a> = dyn FnMut(&[f32], usize, &mut Plan) -> Result<(), ModelError> + 'a;
+
 /// One control step's observation.
 #[derive(Debug, Clone, Copy)]
 pub struct Observation<'a> {
@@ -316,8 +321,49 @@ impl Vla {
         cache: &mut KvCache,
         probe: &mut dyn Probe,
     ) -> Result<StepOutput, ModelError> {
+        self.step_inner(obs, plan, cache, probe, None)
+    }
+
+    /// One control step under `plan`, with `prepare` called between the embedding and the
+    /// backbone: it receives the projected visual rows of this step (rows `1..1 + L_v` of
+    /// [`Vla::embed`]'s output, copied to the host, row-major `[L_v · d]`), the width `d`, and
+    /// the plan, which it may edit before the first layer runs (DivPrune drops from layer 0).
+    pub fn step_prepared(
+        &self,
+        obs: &Observation<'_>,
+        plan: &mut Plan,
+        cache: &mut KvCache,
+        probe: &mut dyn Probe,
+        prepare: &mut Prepare<'_>,
+    ) -> Result<StepOutput, ModelError> {
+        self.step_inner(obs, plan, cache, probe, Some(prepare))
+    }
+
+    fn step_inner(
+        &self,
+        obs: &Observation<'_>,
+        plan: &mut Plan,
+        cache: &mut KvCache,
+        probe: &mut dyn Probe,
+        prepare: Option<&mut Prepare<'_>>,
+    ) -> Result<StepOutput, ModelError> {
         let layout = self.layout(obs.prompt.len());
         let (embeds, embed_flops) = self.embed(obs)?;
+        if let Some(prepare) = prepare {
+            let visual = self.config.grid.num_tokens();
+            let d = self.backbone.config().hidden;
+            let rows = embeds
+                .clone()
+                .narrow(0, 1, visual)
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| ModelError::Shape {
+                    what: "visual embeddings",
+                    got: format!("{e:?}"),
+                    expected: "f32 rows".into(),
+                })?;
+            prepare(&rows, d, plan)?;
+        }
         let planned = self
             .backbone
             .forward_planned(embeds, &layout, plan, cache, probe)?;

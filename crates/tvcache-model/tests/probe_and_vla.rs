@@ -285,3 +285,61 @@ fn unnormalize_by_hand() {
     // x = 0 maps to the middle of [low, high]; x = 1 to high.
     assert_eq!(vla().unnormalize(&[0.0, 1.0, -1.0]), vec![0.0, 2.0, 10.0]);
 }
+
+#[test]
+fn step_prepared_sees_the_visual_rows_and_its_drops_equal_planned_ones() {
+    let v = vla();
+    let f = frames(3);
+    let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+    let prompt = v.encode("push the block");
+    let obs = Observation {
+        frames: &refs,
+        prompt: &prompt,
+        proprio: Some(&[0.1, -0.2]),
+    };
+    let (embeds, _) = v.embed(&obs).unwrap();
+    let d = v.backbone.config().hidden;
+    let expected = host(embeds.narrow(0, 1, 12));
+    let mut seen = Vec::new();
+    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut plan = Plan::compute_all(4, 12);
+    let hooked = v
+        .step_prepared(
+            &obs,
+            &mut plan,
+            &mut cache,
+            &mut NoProbe,
+            &mut |rows: &[f32], width: usize, plan: &mut Plan| {
+                seen = rows.to_vec();
+                assert_eq!(width, d);
+                for j in [0, 5, 11] {
+                    plan.set_drop_from(j, 0)?;
+                }
+                Ok(())
+            },
+        )
+        .unwrap();
+    assert_eq!(seen, expected, "rows 1..1+L_v of embed");
+    let mut ahead = Plan::compute_all(4, 12);
+    for j in [0, 5, 11] {
+        ahead.set_drop_from(j, 0).unwrap();
+    }
+    assert_eq!(plan, ahead);
+    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let planned = v.step(&obs, &mut ahead, &mut cache, &mut NoProbe).unwrap();
+    assert_eq!(hooked.actions, planned.actions);
+    assert_eq!(hooked.flops.total(), planned.flops.total());
+    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let full = v
+        .step(
+            &obs,
+            &mut Plan::compute_all(4, 12),
+            &mut cache,
+            &mut NoProbe,
+        )
+        .unwrap();
+    assert!(
+        hooked.flops.total() < full.flops.total(),
+        "drops save FLOPs"
+    );
+}
