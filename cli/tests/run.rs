@@ -8,25 +8,7 @@ use serde_json::Value;
 
 mod common;
 
-use common::{root, scratch, stderr, tvcache};
-
-/// Runs `method` at `retention` on the reach episodes and returns the JSON report.
-fn report(method: &str, retention: &str, name: &str) -> Value {
-    let json = scratch(name).join("report.json");
-    let o = tvcache(&[
-        "run",
-        "--episodes",
-        "fixtures/episodes/reach",
-        "--method",
-        method,
-        "--retention",
-        retention,
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
-}
+use common::{reach_report as report, root, scratch, stderr, tvcache};
 
 /// The deterministic part of a report: per-task proxies, retention and FLOPs, and per-step
 /// effective retention, FLOPs and set sizes.

@@ -5,6 +5,8 @@
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
+use serde_json::Value;
+
 /// The repository root (where the fixtures are).
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -30,4 +32,23 @@ pub fn scratch(name: &str) -> PathBuf {
 /// The process's standard error as text.
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs `tvcache run --method M --retention R` on the bundled reach episodes and returns the
+/// JSON report; `name` keeps concurrent tests' scratch directories apart.
+pub fn reach_report(method: &str, retention: &str, name: &str) -> Value {
+    let json = scratch(name).join("report.json");
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--method",
+        method,
+        "--retention",
+        retention,
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
 }
