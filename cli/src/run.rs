@@ -68,7 +68,22 @@ pub fn execute(args: &RunArgs) -> Result<Report> {
         session.queries() as u64,
         &format!("{} r={}", args.method, args.retention),
     );
-    let records = session.replay(method, retention, None, || bar.inc(1))?;
+    // With --json, every finished episode is appended to `<json>.partial.jsonl` first, so a
+    // killed run keeps what it finished; the file goes once the report is written.
+    let mut partial = match &args.json {
+        Some(path) => Some(PartialLog::create(path)?),
+        None => None,
+    };
+    let records = session.replay_each(
+        method,
+        retention,
+        None,
+        || bar.inc(1),
+        |rec| match &mut partial {
+            Some(log) => log.append(rec),
+            None => Ok(()),
+        },
+    )?;
     bar.finish_and_clear();
     Ok(Report {
         config: RunConfig {
@@ -154,11 +169,55 @@ pub fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
     Ok(())
 }
 
+/// The episodes a `run --json OUT` has finished, one JSON line each, in `OUT.partial.jsonl`.
+struct PartialLog {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl PartialLog {
+    /// The sidecar path of a report path.
+    fn path_for(report: &Path) -> PathBuf {
+        let mut name = report
+            .file_name()
+            .map(|n| n.to_os_string())
+            .unwrap_or_default();
+        name.push(".partial.jsonl");
+        report.with_file_name(name)
+    }
+
+    fn create(report: &Path) -> Result<Self> {
+        let path = Self::path_for(report);
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("creating {}", parent.display()))?;
+        }
+        let file =
+            std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        Ok(PartialLog { path, file })
+    }
+
+    /// Appends one episode as one line, and waits until it is on disk.
+    fn append(&mut self, rec: &EpisodeRecord) -> Result<()> {
+        use std::io::Write;
+        let line = serde_json::to_string(rec)? + "\n";
+        self.file
+            .write_all(line.as_bytes())
+            .with_context(|| format!("writing {}", self.path.display()))?;
+        self.file
+            .sync_data()
+            .with_context(|| format!("writing {}", self.path.display()))
+    }
+}
+
 /// Runs the subcommand.
 pub fn run(args: &RunArgs) -> Result<()> {
     let report = execute(args)?;
     if let Some(path) = &args.json {
         write_json(path, &report)?;
+        let partial = PartialLog::path_for(path);
+        std::fs::remove_file(&partial)
+            .with_context(|| format!("removing {}", partial.display()))?;
     }
     print(&report);
     Ok(())

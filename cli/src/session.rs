@@ -167,7 +167,20 @@ impl Session {
         method: Method,
         retention: Retention,
         reference: Option<&[Vec<Chunk>]>,
+        on_step: impl FnMut(),
+    ) -> Result<Vec<EpisodeRecord>> {
+        self.replay_each(method, retention, reference, on_step, |_| Ok(()))
+    }
+
+    /// [`Session::replay`], handing every finished episode to `on_episode` as soon as it is done
+    /// (so a caller can keep it safe before the next one starts).
+    pub fn replay_each(
+        &self,
+        method: Method,
+        retention: Retention,
+        reference: Option<&[Vec<Chunk>]>,
         mut on_step: impl FnMut(),
+        mut on_episode: impl FnMut(&EpisodeRecord) -> Result<()>,
     ) -> Result<Vec<EpisodeRecord>> {
         let mut replayer = self.replayer(method, retention)?;
         let mut records = Vec::with_capacity(self.dataset.episodes.len());
@@ -176,6 +189,7 @@ impl Session {
             let rec = replayer
                 .episode(ep, &self.ranges[i], chunks, &mut on_step)
                 .with_context(|| format!("replaying {}", ep.dir.display()))?;
+            on_episode(&rec)?;
             records.push(rec);
         }
         Ok(records)

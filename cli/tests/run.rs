@@ -248,3 +248,55 @@ fn bad_flags_name_their_value() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no/such/data"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_killed_run_keeps_every_finished_episode() {
+    let dir = scratch("killed");
+    let json = dir.join("report.json");
+    let partial = dir.join("report.json.partial.jsonl");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tvcache"))
+        .args([
+            "run",
+            "--episodes",
+            "fixtures/episodes",
+            "--method",
+            "tvcache",
+            "--json",
+            json.to_str().unwrap(),
+        ])
+        .current_dir(root())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    let lines = loop {
+        let n = std::fs::read_to_string(&partial)
+            .map(|t| t.lines().count())
+            .unwrap_or(0);
+        if n >= 1 || std::time::Instant::now() > deadline {
+            break n;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(lines >= 1, "no finished episode was kept");
+    assert!(!json.exists(), "the report is written only at the end");
+    let text = std::fs::read_to_string(&partial).unwrap();
+    for line in text.lines().filter(|l| l.ends_with('}')) {
+        let ep: Value = serde_json::from_str(line).unwrap();
+        assert!(!ep["steps"].as_array().unwrap().is_empty());
+    }
+    // A run that finishes leaves the report and no sidecar.
+    let done = dir.join("done.json");
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--json",
+        done.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(done.exists() && !dir.join("done.json.partial.jsonl").exists());
+}
