@@ -39,5 +39,5 @@ pub use stability::{normalised_entropies, stability_scores};
 pub use tvcache_schedule::{LayerPlan, TvCacheSchedule};
 pub use vla_cache_schedule::{
     VLA_CACHE_DEPTH, VLA_CACHE_GROWTH, VLA_CACHE_LAYERS, VlaCacheSchedule, damp_upward_jumps,
-    vla_reuse_count,
+    scale_layers, vla_reuse_count,
 };

@@ -81,21 +81,10 @@ impl VlaCacheSchedule {
     /// deduplicated and ascending: the same relative depths in a model of `N_L` layers (our
     /// choice; VLA-Cache only ran 32-layer models). Halves round up. Empty when `N_L = 0`.
     pub fn layers_for(&self, depth: usize) -> Vec<usize> {
-        let Some(last) = depth.checked_sub(1) else {
-            return Vec::new();
-        };
-        let (n, d) = (depth as u128, self.reference_depth as u128);
-        let mut scaled: Vec<usize> = self
-            .layers
-            .iter()
-            .map(|&l| {
-                // round(l·n/d) = ⌊(2·l·n + d) / (2·d)⌋, exact in integers.
-                let rounded = (2 * l as u128 * n + d) / (2 * d);
-                usize::try_from(rounded).unwrap_or(usize::MAX).min(last)
-            })
-            .collect();
-        scaled.dedup();
-        scaled
+        match depth.checked_sub(1) {
+            Some(last) => scale_layers(&self.layers, self.reference_depth, depth, last),
+            None => Vec::new(),
+        }
     }
 
     /// The damped reuse proportion of every layer, from the entropy `E^(l)` of every layer.
@@ -173,6 +162,29 @@ pub fn vla_reuse_count(proportion: f32, candidates: usize) -> usize {
     let count = (proportion * candidates as f32).floor();
     let count = if count >= 1.0 { count as usize } else { 1 };
     count.min(candidates)
+}
+
+/// `l' = min(round(l · N_L / D), cap)` for every layer `l` of an ascending list given for a
+/// model of depth `D = reference_depth`, deduplicated: the same relative depths in a model of
+/// `N_L = depth` layers. Halves round up; computed exactly in integers as
+/// `⌊(2·l·N_L + D) / (2·D)⌋`. Shared by every baseline whose layers were published for one depth
+/// (VLA-Cache's reuse layers, SparseVLM's pruning layers).
+pub fn scale_layers(
+    layers: &[usize],
+    reference_depth: usize,
+    depth: usize,
+    cap: usize,
+) -> Vec<usize> {
+    let (n, d) = (depth as u128, reference_depth.max(1) as u128);
+    let mut scaled: Vec<usize> = layers
+        .iter()
+        .map(|&l| {
+            let rounded = (2 * l as u128 * n + d) / (2 * d);
+            usize::try_from(rounded).unwrap_or(usize::MAX).min(cap)
+        })
+        .collect();
+    scaled.dedup();
+    scaled
 }
 
 #[cfg(test)]

@@ -161,17 +161,12 @@ pub fn scaled_prune_layers(
             needed: 2,
         });
     };
-    let (n, d) = (layers as u128, reference_depth as u128);
-    let mut scaled: Vec<usize> = reference
-        .iter()
-        .map(|&l| {
-            // round(l·n/d) = ⌊(2·l·n + d) / (2·d)⌋, exact in integers.
-            let rounded = (2 * l as u128 * n + d) / (2 * d);
-            usize::try_from(rounded).unwrap_or(usize::MAX).min(last)
-        })
-        .collect();
-    scaled.dedup();
-    Ok(scaled)
+    Ok(tvcache_layers::scale_layers(
+        reference,
+        reference_depth,
+        layers,
+        last,
+    ))
 }
 
 /// `n_s = ⌈r^{s/S} · L_v⌉` for the pruning stages `s = 1 … S`: a geometric shrink that keeps the

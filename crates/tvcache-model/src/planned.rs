@@ -417,7 +417,7 @@ fn capture(
     let vis = probs.narrow(3, layout.bos, n_keyed);
     let probs = full;
     let text = || vis.clone().narrow(2, text_row, layout.text);
-    let spread = |data: Vec<f32>, rows: usize| -> Array2<f32> {
+    let spread = |data: &[f32], rows: usize| -> Array2<f32> {
         let mut out = Array2::<f32>::zeros((rows, layout.visual));
         for r in 0..rows {
             for (c, &j) in keyed.iter().enumerate() {
@@ -432,7 +432,7 @@ fn capture(
         let mut out = Array3::<f32>::zeros((heads, layout.text, layout.visual));
         for n in 0..heads {
             let block = spread(
-                data[n * layout.text * n_keyed..(n + 1) * layout.text * n_keyed].to_vec(),
+                &data[n * layout.text * n_keyed..(n + 1) * layout.text * n_keyed],
                 layout.text,
             );
             out.index_axis_mut(ndarray::Axis(0), n).assign(&block);
@@ -440,11 +440,11 @@ fn capture(
         captured.per_head = Some(out);
     }
     if request.head_mean {
-        captured.head_mean = Some(spread(host(text().mean_dim(1)), layout.text));
+        captured.head_mean = Some(spread(&host(text().mean_dim(1)), layout.text));
     }
     if request.action_mean {
         let rows = vis.narrow(2, action_row, layout.action).mean_dim(1);
-        captured.action_mean = Some(spread(host(rows), layout.action));
+        captured.action_mean = Some(spread(&host(rows), layout.action));
     }
     if let Some(probs) = probs {
         captured.full_entropy = Some(full_attention_entropy(probs));
