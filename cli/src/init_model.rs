@@ -22,45 +22,90 @@ pub struct InitModelArgs {
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
-    /// Decoder layers (K = 4 reuse layers with d_min = 2 need at least 7).
-    #[arg(long, default_value_t = 8)]
-    layers: usize,
-    /// Model width d.
-    #[arg(long, default_value_t = 128)]
-    hidden: usize,
-    /// Attention heads.
-    #[arg(long, default_value_t = 8)]
-    heads: usize,
-    /// Key/value heads (grouped-query attention when below --heads).
-    #[arg(long, default_value_t = 8)]
-    kv_heads: usize,
-    /// MLP width m (LLaMA-2-7B's ratio m/d = 11008/4096 ≈ 2.69 by default).
-    #[arg(long)]
-    intermediate: Option<usize>,
-    /// Patch side in pixels (14, OpenVLA's).
-    #[arg(long, default_value_t = 14)]
-    patch: usize,
-    /// Action chunk length (OpenVLA-OFT predicts 8 steps).
-    #[arg(long, default_value_t = 8)]
-    chunk: usize,
-    /// The gripper's action dimension, compared by sign in the proxies.
-    #[arg(long)]
-    gripper_dim: Option<usize>,
+    #[command(flatten)]
+    shape: ModelShape,
     /// Seed of the weights.
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
 
+/// The size of a policy; its inputs and outputs come from the episodes.
+#[derive(Debug, Clone, Args, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct ModelShape {
+    /// Decoder layers (K = 4 reuse layers with d_min = 2 need at least 7).
+    #[arg(long, default_value_t = 8)]
+    pub layers: usize,
+    /// Model width d.
+    #[arg(long, default_value_t = 128)]
+    pub hidden: usize,
+    /// Attention heads.
+    #[arg(long, default_value_t = 8)]
+    pub heads: usize,
+    /// Key/value heads (grouped-query attention when below --heads).
+    #[arg(long, default_value_t = 8)]
+    pub kv_heads: usize,
+    /// MLP width m (LLaMA-2-7B's ratio m/d = 11008/4096 ≈ 2.69 by default).
+    #[arg(long)]
+    pub intermediate: Option<usize>,
+    /// Patch side in pixels (14, OpenVLA's).
+    #[arg(long, default_value_t = 14)]
+    pub patch: usize,
+    /// Action chunk length (OpenVLA-OFT predicts 8 steps).
+    #[arg(long, default_value_t = 8)]
+    pub chunk: usize,
+    /// The gripper's action dimension, compared by sign in the proxies.
+    #[arg(long)]
+    pub gripper_dim: Option<usize>,
+}
+
 /// Runs the subcommand.
 pub fn run(args: &InitModelArgs) -> Result<()> {
     let ds = Dataset::open(&args.episodes)?;
-    let first = &ds.episodes[0];
+    let model = random_model(
+        &ds,
+        &args.shape,
+        None,
+        args.seed,
+        &Backend::default().device(),
+    )?;
+    model
+        .save(&args.out)
+        .with_context(|| format!("saving to {}", args.out.display()))?;
+    let shape = &args.shape;
+    let grid = model.config().grid;
+    println!(
+        "wrote {}: {} layers, d = {}, {} heads, {} visual tokens, {} actions × {} steps, {} proprio, vocabulary {}",
+        args.out.display(),
+        shape.layers,
+        shape.hidden,
+        shape.heads,
+        grid.num_tokens(),
+        model.config().action_dim,
+        shape.chunk,
+        model.config().proprio_dim,
+        model.tokenizer().len()
+    );
+    Ok(())
+}
+
+/// A randomly initialised policy of `shape` for the episodes of `ds`, on `device`. The action
+/// bounds are `bounds` when given, else each dimension's minimum and maximum over `ds`.
+pub fn random_model(
+    ds: &Dataset,
+    shape: &ModelShape,
+    bounds: Option<(Vec<f32>, Vec<f32>)>,
+    seed: u64,
+    device: &tvcache_model::Device,
+) -> Result<Vla> {
+    let Some(first) = ds.episodes.first() else {
+        bail!("{}: no episodes", ds.root.display());
+    };
     let (h, w) = first.image_size;
     let cameras = first.cameras.len().max(1);
-    let Some(grid) = VisualGrid::for_image(h, w, args.patch, cameras) else {
+    let Some(grid) = VisualGrid::for_image(h, w, shape.patch, cameras) else {
         bail!(
             "--patch: {} does not divide the episodes' image_size [{h}, {w}]",
-            args.patch
+            shape.patch
         );
     };
     let a = first.action_dim();
@@ -87,13 +132,13 @@ pub fn run(args: &InitModelArgs) -> Result<()> {
         }
     }
     let hf = HfLlamaConfig {
-        hidden_size: args.hidden,
-        intermediate_size: args
+        hidden_size: shape.hidden,
+        intermediate_size: shape
             .intermediate
-            .unwrap_or((args.hidden as f64 * 11008.0 / 4096.0).round() as usize),
-        num_hidden_layers: args.layers,
-        num_attention_heads: args.heads,
-        num_key_value_heads: Some(args.kv_heads),
+            .unwrap_or((shape.hidden as f64 * 11008.0 / 4096.0).round() as usize),
+        num_hidden_layers: shape.layers,
+        num_attention_heads: shape.heads,
+        num_key_value_heads: Some(shape.kv_heads),
         head_dim: None,
         rms_norm_eps: 1e-5,
         rope_theta: Some(10_000.0),
@@ -109,37 +154,15 @@ pub fn run(args: &InitModelArgs) -> Result<()> {
     let config = VlaConfig {
         grid,
         action_dim: a,
-        chunk: args.chunk,
+        chunk: shape.chunk,
         proprio_dim: p,
-        action_bounds: Some((lo, hi)),
-        gripper_dim: args.gripper_dim,
+        action_bounds: Some(bounds.unwrap_or((lo, hi))),
+        gripper_dim: shape.gripper_dim,
     };
-    if args.chunk == 0 {
+    if shape.chunk == 0 {
         bail!("--chunk: 0 must be positive");
     }
     let tokenizer =
         Tokenizer::from_instructions(ds.episodes.iter().map(|e| e.instruction.as_str()));
-    let model = Vla::random(
-        backbone,
-        config,
-        tokenizer,
-        args.seed,
-        &Backend::default().device(),
-    );
-    model
-        .save(&args.out)
-        .with_context(|| format!("saving to {}", args.out.display()))?;
-    println!(
-        "wrote {}: {} layers, d = {}, {} heads, {} visual tokens, {} actions × {} steps, {} proprio, vocabulary {}",
-        args.out.display(),
-        args.layers,
-        args.hidden,
-        args.heads,
-        grid.num_tokens(),
-        a,
-        args.chunk,
-        p,
-        model.tokenizer().len()
-    );
-    Ok(())
+    Ok(Vla::random(backbone, config, tokenizer, seed, device))
 }

@@ -2,6 +2,7 @@
 
 mod backbone;
 mod capture;
+mod evaluate;
 mod export;
 mod flops;
 mod init_model;
@@ -15,6 +16,7 @@ mod session;
 mod summary;
 mod sweep;
 mod tables;
+mod train;
 
 use std::process::ExitCode;
 
@@ -43,6 +45,11 @@ enum Command {
     Merge(merge::MergeArgs),
     /// Write a randomly initialised policy shaped for a dataset.
     InitModel(init_model::InitModelArgs),
+    /// What a policy has learned: action error against the expert and a constant, instruction
+    /// sensitivity, text→vision attention entropy per layer and head.
+    Eval(evaluate::EvalArgs),
+    /// Train a policy by behaviour cloning on recorded episodes (resumable).
+    Train(train::TrainArgs),
 }
 
 fn main() -> ExitCode {
@@ -61,6 +68,8 @@ fn main() -> ExitCode {
         Command::Sweep(args) => sweep::run(&args),
         Command::Merge(args) => merge::run(&args),
         Command::InitModel(args) => init_model::run(&args),
+        Command::Train(args) => train::run(&args),
+        Command::Eval(args) => evaluate::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -82,6 +82,19 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
         serde_json::from_str(&text).context("tvcache flops --json: output")
     };
     let tables = scratch.0.join("tables");
+    let policy = tables.join("policy.md").to_string_lossy().into_owned();
+    cargo(
+        root,
+        &tvcache(&[
+            "eval",
+            "--episodes",
+            "fixtures/episodes",
+            "--model",
+            "fixtures/model",
+            "--out",
+            &policy,
+        ]),
+    )?;
     for (name, text) in flops_tables(&results, &mut flops)? {
         let path = tables.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;

@@ -68,4 +68,12 @@ pub enum ModelError {
         /// The hook's error.
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    /// A training checkpoint (the optimizer state) could not be written or read.
+    #[error("{}: {reason}", path.display())]
+    Checkpoint {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
 }

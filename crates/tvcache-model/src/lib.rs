@@ -10,6 +10,8 @@
 //!   algorithms and may drop tokens for deeper layers (paper §III, VLA-Cache's forward).
 //! - [`Vla`]: the OpenVLA-OFT-shaped policy around it (raw-patch embedding, word prompt,
 //!   parallel action queries, linear action head).
+//! - [`Trainer`]: behaviour cloning with burn's autodiff and AdamW on the L1 loss of normalised
+//!   action chunks (OpenVLA-OFT's), over [`Vla::embed_batch`] / [`Vla::predict_batch`].
 //! - [`flops`]: exact matmul FLOPs of what ran, beside the papers' convention.
 //!
 //! Only this crate knows burn. The backend is burn-flex on the CPU by default; the deprecated
@@ -23,6 +25,7 @@ mod init;
 mod llama;
 mod planned;
 mod tokenizer;
+mod train;
 mod vla;
 mod weights;
 
@@ -38,6 +41,7 @@ pub use planned::{
     full_attention_entropy,
 };
 pub use tokenizer::{PROMPT_TEMPLATE, Tokenizer, prompt, split_words};
+pub use train::{Batch, OptimSettings, Trainer, l1_loss, learning_rate};
 pub use vla::{Observation, Prepare, StepOutput, Vla, VlaConfig, VlaFile, patchify};
 pub use weights::{
     NamedTensor, TensorFile, llama_tensors, load_hf_llama, load_llama_tensors, read_hf_config,

@@ -261,7 +261,8 @@ impl Vla {
         }
     }
 
-    /// The `[L, d]` input embeddings of a step, and the FLOPs they took.
+    /// The `[L, d]` input embeddings of a step, and the FLOPs they took: [`Vla::embed_batch`]
+    /// on a batch of one, so inference and training embed identically.
     pub fn embed(&self, obs: &Observation<'_>) -> Result<(Tensor<2>, u64), ModelError> {
         let device = self.bos.val().device();
         let grid = self.config.grid;
@@ -269,31 +270,18 @@ impl Vla {
         let n = grid.num_tokens();
         let pv = grid.patch_values();
         let d = self.backbone.config().hidden;
-        let patches = Tensor::<2>::from_data(TensorData::new(patches, [n, pv]), &device);
-        let visual = self.patch_embed.forward(patches) + self.visual_pos.val();
+        let patches = Tensor::<3>::from_data(TensorData::new(patches, [1, n, pv]), &device);
         let mut flops = crate::flops::matmul_flops(1, n, pv, d);
-        let vocab = self.tokenizer.len();
-        if let Some(&bad) = obs.prompt.iter().find(|&&id| id >= vocab) {
-            return Err(ModelError::Shape {
-                what: "prompt",
-                got: format!("id {bad}"),
-                expected: format!("ids below {vocab}"),
-            });
-        }
-        let ids: Vec<i64> = obs.prompt.iter().map(|&i| i as i64).collect();
-        let ids = Tensor::<2, burn::tensor::Int>::from_data(
-            TensorData::new(ids, [1, obs.prompt.len()]),
-            &device,
-        );
-        let words: Tensor<2> = self.word_embed.forward(ids).squeeze_dim(0);
-        let mut parts = vec![self.bos.val(), visual, words];
-        match (&self.proprio_proj, obs.proprio) {
-            (Some(proj), Some(p)) if p.len() == self.config.proprio_dim => {
-                let p = Tensor::<2>::from_data(TensorData::new(p.to_vec(), [1, p.len()]), &device);
-                parts.push(proj.forward(p));
+        let ids = self.prompt_tensor(obs.prompt, 1, &device)?;
+        let proprio = match (&self.proprio_proj, obs.proprio) {
+            (Some(_), Some(p)) if p.len() == self.config.proprio_dim => {
                 flops += crate::flops::matmul_flops(1, 1, self.config.proprio_dim, d);
+                Some(Tensor::<3>::from_data(
+                    TensorData::new(p.to_vec(), [1, 1, p.len()]),
+                    &device,
+                ))
             }
-            (None, None) => {}
+            (None, None) => None,
             (Some(_), given) => {
                 return Err(ModelError::Shape {
                     what: "proprio",
@@ -308,9 +296,114 @@ impl Vla {
                     expected: "none (the model takes no proprio)".into(),
                 });
             }
+        };
+        let embeds = self.embed_batch(patches, ids, proprio)?;
+        Ok((embeds.squeeze_dim(0), flops))
+    }
+
+    /// Prompt ids as a `[batch, n]` tensor, every id checked against the vocabulary; `ids` holds
+    /// `batch` prompts of equal length back to back.
+    pub fn prompt_tensor(
+        &self,
+        ids: &[usize],
+        batch: usize,
+        device: &Device,
+    ) -> Result<Tensor<2, burn::tensor::Int>, ModelError> {
+        let vocab = self.tokenizer.len();
+        if let Some(&bad) = ids.iter().find(|&&id| id >= vocab) {
+            return Err(ModelError::Shape {
+                what: "prompt",
+                got: format!("id {bad}"),
+                expected: format!("ids below {vocab}"),
+            });
         }
-        parts.push(self.action_queries.val());
-        Ok((Tensor::cat(parts, 0), flops))
+        if batch == 0 || ids.len() % batch != 0 {
+            return Err(ModelError::Shape {
+                what: "prompt",
+                got: format!("{} ids", ids.len()),
+                expected: format!("a multiple of the batch size {batch}"),
+            });
+        }
+        let data: Vec<i64> = ids.iter().map(|&i| i as i64).collect();
+        Ok(Tensor::from_data(
+            TensorData::new(data, [batch, ids.len() / batch]),
+            device,
+        ))
+    }
+
+    /// The input embeddings of a batch of steps that share one prompt length:
+    /// `[BOS] [patch_embed(patches) + visual_pos] [word_embed(prompt)] [proprio_proj(proprio)]
+    /// [action queries]`.
+    ///
+    /// # Shapes
+    /// - patches: `[B, L_v, patch²·3]` (from [`patchify`]); prompt: `[B, T]`;
+    ///   proprio: `[B, 1, P]` when the model takes proprio
+    /// - returns `[B, L, d]`
+    pub fn embed_batch(
+        &self,
+        patches: Tensor<3>,
+        prompt: Tensor<2, burn::tensor::Int>,
+        proprio: Option<Tensor<3>>,
+    ) -> Result<Tensor<3>, ModelError> {
+        let [b, n, pv] = patches.dims();
+        let d = self.backbone.config().hidden;
+        let expect = [
+            b,
+            self.config.grid.num_tokens(),
+            self.config.grid.patch_values(),
+        ];
+        if [b, n, pv] != expect || prompt.dims()[0] != b {
+            return Err(ModelError::Shape {
+                what: "batch",
+                got: format!("patches {:?}, prompt {:?}", [b, n, pv], prompt.dims()),
+                expected: format!("patches {expect:?} and a prompt of {b} rows"),
+            });
+        }
+        // [B, L_v, pv] · [pv, d] + [1, L_v, d]
+        let visual = self.patch_embed.forward(patches) + self.visual_pos.val().reshape([1, n, d]);
+        // [B, T] → [B, T, d]
+        let words = self.word_embed.forward(prompt);
+        let mut parts = vec![
+            self.bos.val().reshape([1, 1, d]).repeat_dim(0, b),
+            visual,
+            words,
+        ];
+        match (&self.proprio_proj, proprio) {
+            (Some(proj), Some(p)) if p.dims() == [b, 1, self.config.proprio_dim] => {
+                parts.push(proj.forward(p));
+            }
+            (None, None) => {}
+            (_, given) => {
+                return Err(ModelError::Shape {
+                    what: "proprio",
+                    got: format!("{:?}", given.map(|p| p.dims())),
+                    expected: format!("[{b}, 1, {}]", self.config.proprio_dim),
+                });
+            }
+        }
+        let chunk = self.config.chunk;
+        parts.push(
+            self.action_queries
+                .val()
+                .reshape([1, chunk, d])
+                .repeat_dim(0, b),
+        );
+        Ok(Tensor::cat(parts, 1))
+    }
+
+    /// Normalised action chunks of a batch with every token computed: the plain backbone
+    /// forward, the action queries' rows through the head. Training uses this; it equals
+    /// [`Vla::step`] with nothing reused (a test holds them together).
+    ///
+    /// # Shapes
+    /// - embeds: `[B, L, d]` (from [`Vla::embed_batch`]) → `[B, chunk, A]`
+    pub fn predict_batch(&self, embeds: Tensor<3>) -> Tensor<3> {
+        let [_, len, _] = embeds.dims();
+        let chunk = self.config.chunk;
+        let hidden = self.backbone.forward_plain(embeds, len - chunk);
+        // [B, L, d] → [B, chunk, d] → [B, chunk, A]
+        self.action_head
+            .forward(hidden.narrow(1, len - chunk, chunk))
     }
 
     /// One control step under `plan`.
@@ -394,6 +487,26 @@ impl Vla {
                 .iter()
                 .zip(lo.iter().zip(hi))
                 .map(|(&x, (&l, &h))| l + (x + 1.0) * 0.5 * (h - l))
+                .collect(),
+        }
+    }
+
+    /// Maps an action in robot units into `[-1, 1]` with the stored bounds, clamped (the
+    /// inverse of [`Vla::unnormalize`] inside the bounds); a dimension whose bounds coincide
+    /// maps to 0.
+    pub fn normalize(&self, row: &[f32]) -> Vec<f32> {
+        match &self.config.action_bounds {
+            None => row.to_vec(),
+            Some((lo, hi)) => row
+                .iter()
+                .zip(lo.iter().zip(hi))
+                .map(|(&x, (&l, &h))| {
+                    if h > l {
+                        (2.0 * (x - l) / (h - l) - 1.0).clamp(-1.0, 1.0)
+                    } else {
+                        0.0
+                    }
+                })
                 .collect(),
         }
     }

@@ -1,0 +1,471 @@
+//! `tvcache train`: behaviour cloning of a policy on recorded episodes, resumable.
+//!
+//! Every frame of every episode is a sample; its target is the expert's action chunk at the
+//! policy's control rate (`--control-hz`): with 80 Hz recordings and a 20 Hz policy, chunk step
+//! `k` of frame `t` is the action of frame `t + 4k`, so a model trained on 80 Hz frames predicts
+//! the same 0.4 s chunk that a 20 Hz replay executes. Past an episode's end the last action is
+//! repeated (the robot holds still).
+//!
+//! Samples are grouped by prompt length so a batch needs no padding; each epoch shuffles the
+//! samples within the groups and the batches across them, from the seed and the epoch alone,
+//! so the batch of every step is known in advance and a resumed run sees the same batches.
+//!
+//! Files in `--out`: `train.json` (the whole configuration, written first), `loss.csv` (one line
+//! per step, synced at every checkpoint), `checkpoints/step-NNNNNN/` (weights, `optimizer.bpk`)
+//! with `checkpoints/latest.json` naming the newest, and `model/` (the final policy, with
+//! copies of `train.json` and `loss.csv`).
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use tvcache_episodes::Dataset;
+use tvcache_model::{Backend, Batch, Init, OptimSettings, Trainer, Vla, patchify};
+
+use crate::init_model::{ModelShape, random_model};
+
+/// Arguments of `train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Dataset of recorded episodes to learn from.
+    #[arg(long)]
+    episodes: PathBuf,
+    /// Output directory (see the module documentation for its files).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    shape: ModelShape,
+    /// The policy's control rate in Hz; every episode's fps must be a multiple of it.
+    #[arg(long, default_value_t = 20.0)]
+    control_hz: f64,
+    /// Optimizer steps.
+    #[arg(long, default_value_t = 6000)]
+    steps: usize,
+    /// Samples per step.
+    #[arg(long, default_value_t = 16)]
+    batch_size: usize,
+    /// Peak learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Linear warm-up steps.
+    #[arg(long, default_value_t = 200)]
+    warmup: usize,
+    /// AdamW weight decay.
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// Seed of the weights and of the sample order.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: usize,
+    /// Continue from the newest checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Stop once this invocation has run N steps (checkpointing there), to split a long run
+    /// into sessions; continue it with --resume.
+    #[arg(long)]
+    stop_after: Option<usize>,
+}
+
+/// `train.json`: everything that determines the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// The dataset directory as given.
+    pub episodes: PathBuf,
+    /// Episode directories relative to it, in dataset order, with their frame counts.
+    pub episode_frames: Vec<(String, usize)>,
+    /// The model's size.
+    pub shape: ModelShape,
+    /// The policy's control rate.
+    pub control_hz: f64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Seed of weights and order.
+    pub seed: u64,
+    /// The optimizer.
+    pub optim: OptimSettings,
+    /// Action bounds used to normalise: each dimension's 1st and 99th percentile over the
+    /// training actions (OpenVLA's "BOUNDS_Q99" normalisation).
+    pub action_low: Vec<f32>,
+    /// See `action_low`.
+    pub action_high: Vec<f32>,
+    /// Steps between checkpoints.
+    pub checkpoint_every: usize,
+}
+
+/// `checkpoints/latest.json`.
+#[derive(Debug, Serialize, Deserialize)]
+struct Latest {
+    step: usize,
+    dir: String,
+}
+
+/// One sample: an episode and a frame.
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    episode: usize,
+    frame: usize,
+}
+
+/// The training data in memory: decoded frames, prompts and normalised target chunks.
+struct Data {
+    frames: Vec<Vec<Vec<u8>>>,
+    prompts: Vec<Vec<usize>>,
+    proprio: Vec<Option<Vec<Vec<f32>>>>,
+    targets: Vec<Vec<Vec<f32>>>,
+    groups: Vec<Vec<Sample>>,
+}
+
+/// Runs the subcommand.
+pub fn run(args: &TrainArgs) -> Result<()> {
+    if args.batch_size == 0 || args.steps == 0 || args.checkpoint_every == 0 {
+        bail!("--batch-size, --steps and --checkpoint-every must be positive");
+    }
+    if !(args.control_hz.is_finite() && args.control_hz > 0.0) {
+        bail!("--control-hz: {} must be positive", args.control_hz);
+    }
+    let ds = Dataset::open(&args.episodes)?;
+    let (low, high) = q99_bounds(&ds);
+    let config = TrainConfig {
+        episodes: args.episodes.clone(),
+        episode_frames: ds
+            .episodes
+            .iter()
+            .map(|e| {
+                let rel = e.dir.strip_prefix(&ds.root).unwrap_or(&e.dir);
+                (rel.display().to_string(), e.len())
+            })
+            .collect(),
+        shape: args.shape.clone(),
+        control_hz: args.control_hz,
+        batch_size: args.batch_size,
+        seed: args.seed,
+        optim: OptimSettings {
+            lr: args.lr,
+            warmup: args.warmup,
+            steps: args.steps,
+            // Our choices: decay to a tenth of the peak; clip at global norm 1 (OpenVLA-OFT
+            // fine-tunes with a clip of 1.0).
+            final_lr_fraction: 0.1,
+            weight_decay: args.weight_decay,
+            grad_clip: 1.0,
+        },
+        action_low: low,
+        action_high: high,
+        checkpoint_every: args.checkpoint_every,
+    };
+    let config_path = args.out.join("train.json");
+    let checkpoints = args.out.join("checkpoints");
+    let latest_path = checkpoints.join("latest.json");
+    let device = Trainer::device(Backend::default().device());
+    let (mut trainer, start) = if args.resume {
+        let saved: TrainConfig = read_json(&config_path)?;
+        if saved != config {
+            bail!(
+                "{}: the saved configuration differs from this command's; resume with the same flags",
+                config_path.display()
+            );
+        }
+        let latest: Latest = read_json(&latest_path)?;
+        let dir = checkpoints.join(&latest.dir);
+        let model = Vla::load(&dir, &device)
+            .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
+        let mut trainer = Trainer::new(model, config.optim.clone());
+        trainer.load_optimizer(&dir.join("optimizer.bpk"))?;
+        eprintln!("resuming from step {} ({})", latest.step, dir.display());
+        (trainer, latest.step)
+    } else {
+        if latest_path.exists() {
+            bail!(
+                "{}: a run is already here; pass --resume to continue it or choose another --out",
+                latest_path.display()
+            );
+        }
+        let bounds = Some((config.action_low.clone(), config.action_high.clone()));
+        let model = random_model(&ds, &config.shape, bounds, config.seed, &device)?;
+        (Trainer::new(model, config.optim.clone()), 0)
+    };
+    let data = load_data(&ds, trainer.model(), config.control_hz)?;
+    let per_epoch: usize = data
+        .groups
+        .iter()
+        .map(|g| g.len() / config.batch_size)
+        .sum();
+    if per_epoch == 0 {
+        bail!(
+            "{}: fewer samples of one prompt length than --batch-size {}",
+            args.episodes.display(),
+            config.batch_size
+        );
+    }
+    if !args.resume {
+        // Only now that the data is known to fit: a refused run leaves no directory behind.
+        std::fs::create_dir_all(&checkpoints)
+            .with_context(|| format!("creating {}", checkpoints.display()))?;
+        write_json(&config_path, &config)?;
+    }
+    let samples: usize = data.groups.iter().map(Vec::len).sum();
+    eprintln!(
+        "{} episodes, {samples} samples, {per_epoch} batches of {} per epoch, {} steps",
+        ds.episodes.len(),
+        config.batch_size,
+        config.optim.steps
+    );
+
+    let loss_path = args.out.join("loss.csv");
+    let mut log = open_log(&loss_path, start)?;
+    let bar = crate::progress::bar(config.optim.steps as u64, "training");
+    bar.set_position(start as u64);
+    let began = Instant::now();
+    let mut order: Option<(usize, Vec<Vec<Sample>>)> = None;
+    let mut smoothed: Option<f32> = None;
+    let end = args
+        .stop_after
+        .map_or(config.optim.steps, |n| (start + n).min(config.optim.steps));
+    for step in start..end {
+        let epoch = step / per_epoch;
+        if order.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            order = Some((epoch, epoch_batches(&data.groups, &config, epoch)));
+        }
+        let batches = order.as_ref().map(|(_, b)| b.as_slice()).unwrap_or(&[]);
+        let batch = make_batch(&data, &batches[step % per_epoch], trainer.model())?;
+        let loss = trainer.step(&batch, step)?;
+        if !loss.is_finite() {
+            bail!("step {step}: the loss is {loss}; lower --lr");
+        }
+        let lr = tvcache_model::learning_rate(step, trainer.settings());
+        writeln!(log, "{step},{loss},{lr}").context("writing loss.csv")?;
+        let s = smoothed.map_or(loss, |s| 0.98 * s + 0.02 * loss);
+        smoothed = Some(s);
+        bar.set_message(format!("training, loss {s:.4}"));
+        bar.inc(1);
+        let done = step + 1;
+        if done % config.checkpoint_every == 0 || done == end {
+            log.sync_all().context("syncing loss.csv")?;
+            checkpoint(&trainer, &checkpoints, done)?;
+        }
+    }
+    bar.finish_and_clear();
+    let ran = end - start;
+    let secs = began.elapsed().as_secs_f64();
+    let rate = ran as f64 / secs.max(1e-9);
+    if end < config.optim.steps {
+        println!(
+            "stopped after step {end} of {} ({rate:.2} steps/s); continue with --resume",
+            config.optim.steps
+        );
+        return Ok(());
+    }
+    let model_dir = args.out.join("model");
+    trainer
+        .model()
+        .save(&model_dir)
+        .with_context(|| format!("saving {}", model_dir.display()))?;
+    for file in ["train.json", "loss.csv"] {
+        std::fs::copy(args.out.join(file), model_dir.join(file))
+            .with_context(|| format!("copying {file} into {}", model_dir.display()))?;
+    }
+    println!(
+        "trained {ran} steps in {secs:.0} s ({rate:.2} steps/s); final smoothed loss {:.4}; model in {}",
+        smoothed.unwrap_or(f32::NAN),
+        model_dir.display()
+    );
+    Ok(())
+}
+
+/// Each action dimension's 1st and 99th percentile over every action of `ds`.
+fn q99_bounds(ds: &Dataset) -> (Vec<f32>, Vec<f32>) {
+    let a = ds.episodes.first().map_or(0, |e| e.action_dim());
+    let mut low = Vec::with_capacity(a);
+    let mut high = Vec::with_capacity(a);
+    for d in 0..a {
+        let v: Vec<f64> = ds
+            .episodes
+            .iter()
+            .flat_map(|e| e.actions.iter().map(move |r| f64::from(r[d])))
+            .collect();
+        low.push(tvcache_types::stats::quantile(&v, 0.01).unwrap_or(-1.0) as f32);
+        high.push(tvcache_types::stats::quantile(&v, 0.99).unwrap_or(1.0) as f32);
+    }
+    (low, high)
+}
+
+/// Decodes every frame and builds every sample's normalised target chunk.
+fn load_data(ds: &Dataset, model: &Vla, control_hz: f64) -> Result<Data> {
+    let chunk = model.config().chunk;
+    let cameras = model.config().grid.cameras();
+    let mut data = Data {
+        frames: Vec::new(),
+        prompts: Vec::new(),
+        proprio: Vec::new(),
+        targets: Vec::new(),
+        groups: Vec::new(),
+    };
+    let total: usize = ds.episodes.iter().map(|e| e.len()).sum();
+    let bar = crate::progress::bar(total as u64, "decoding frames");
+    let mut by_len: std::collections::BTreeMap<usize, Vec<Sample>> = Default::default();
+    for (e, ep) in ds.episodes.iter().enumerate() {
+        let ratio = ep.fps / control_hz;
+        let stride = ratio.round() as usize;
+        if stride == 0 || (ratio - stride as f64).abs() > 1e-6 {
+            bail!(
+                "{}: field `fps`: {} is not a multiple of --control-hz {control_hz}",
+                ep.dir.join("episode.json").display(),
+                ep.fps
+            );
+        }
+        let mut frames = Vec::with_capacity(ep.len());
+        for t in 0..ep.len() {
+            let mut cams = Vec::with_capacity(cameras);
+            for c in 0..cameras {
+                cams.push(ep.load_frame(t, c)?);
+            }
+            frames.push(cams.concat());
+            bar.inc(1);
+        }
+        let last = ep.len() - 1;
+        let targets = (0..ep.len())
+            .map(|t| {
+                (0..chunk)
+                    .flat_map(|k| model.normalize(&ep.actions[(t + k * stride).min(last)]))
+                    .collect()
+            })
+            .collect();
+        let prompt = model.encode(&ep.instruction);
+        by_len
+            .entry(prompt.len())
+            .or_default()
+            .extend((0..ep.len()).map(|frame| Sample { episode: e, frame }));
+        data.frames.push(frames);
+        data.prompts.push(prompt);
+        data.proprio.push(ep.proprio.clone());
+        data.targets.push(targets);
+    }
+    bar.finish_and_clear();
+    data.groups = by_len.into_values().collect();
+    Ok(data)
+}
+
+/// The batches of `epoch`: every group shuffled and cut into full batches, the batches of all
+/// groups shuffled together (Fisher–Yates from a generator seeded by the seed and the epoch).
+fn epoch_batches(groups: &[Vec<Sample>], config: &TrainConfig, epoch: usize) -> Vec<Vec<Sample>> {
+    let mut rng = Init::new(
+        config
+            .seed
+            .wrapping_mul(1_000_003)
+            .wrapping_add(epoch as u64),
+    );
+    let mut batches = Vec::new();
+    for group in groups {
+        let mut g = group.clone();
+        shuffle(&mut g, &mut rng);
+        batches.extend(g.chunks_exact(config.batch_size).map(<[Sample]>::to_vec));
+    }
+    shuffle(&mut batches, &mut rng);
+    batches
+}
+
+/// Fisher–Yates with `rng`.
+fn shuffle<T>(v: &mut [T], rng: &mut Init) {
+    for i in (1..v.len()).rev() {
+        let j = ((rng.uniform() * (i + 1) as f64) as usize).min(i);
+        v.swap(i, j);
+    }
+}
+
+/// The host batch of `samples`.
+fn make_batch(data: &Data, samples: &[Sample], model: &Vla) -> Result<Batch> {
+    let grid = model.config().grid;
+    let (h, w) = grid.image_size();
+    let mut batch = Batch {
+        size: samples.len(),
+        patches: Vec::with_capacity(samples.len() * grid.num_tokens() * grid.patch_values()),
+        prompts: Vec::new(),
+        proprio: (model.config().proprio_dim > 0).then(Vec::new),
+        targets: Vec::new(),
+    };
+    for s in samples {
+        let frame = &data.frames[s.episode][s.frame];
+        let cams: Vec<&[u8]> = frame.chunks(h * w * 3).collect();
+        batch.patches.extend(patchify(&cams, &grid)?);
+        batch.prompts.extend(&data.prompts[s.episode]);
+        if let Some(p) = batch.proprio.as_mut() {
+            let Some(rows) = &data.proprio[s.episode] else {
+                bail!(
+                    "episode {} has no proprio but the model takes it",
+                    s.episode
+                );
+            };
+            p.extend(&rows[s.frame]);
+        }
+        batch.targets.extend(&data.targets[s.episode][s.frame]);
+    }
+    Ok(batch)
+}
+
+/// Writes the checkpoint of step `step` and points `latest.json` at it; older checkpoints are
+/// removed once the pointer has moved.
+fn checkpoint(trainer: &Trainer, dir: &Path, step: usize) -> Result<()> {
+    let name = format!("step-{step:06}");
+    let target = dir.join(&name);
+    trainer
+        .model()
+        .save(&target)
+        .with_context(|| format!("writing the checkpoint {}", target.display()))?;
+    trainer.save_optimizer(&target.join("optimizer.bpk"))?;
+    write_json(
+        &dir.join("latest.json"),
+        &Latest {
+            step,
+            dir: name.clone(),
+        },
+    )?;
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for entry in entries.flatten() {
+            let n = entry.file_name().to_string_lossy().into_owned();
+            if n.starts_with("step-") && n != name {
+                let _ = std::fs::remove_dir_all(entry.path());
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `loss.csv` opened for appending, holding only the steps before `start` (a resumed run drops
+/// the lines written after its checkpoint, and a torn last line).
+fn open_log(path: &Path, start: usize) -> Result<File> {
+    let mut kept = String::from("step,loss,lr\n");
+    if start > 0 {
+        let f = File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        for line in BufReader::new(f).lines().skip(1) {
+            let line = line.with_context(|| format!("reading {}", path.display()))?;
+            let step = line.split(',').next().and_then(|s| s.parse::<usize>().ok());
+            if line.split(',').count() == 3 && step.is_some_and(|s| s < start) {
+                kept.push_str(&line);
+                kept.push('\n');
+            }
+        }
+    }
+    tvcache_model::atomic_write(path, kept.as_bytes())?;
+    OpenOptions::new()
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    tvcache_model::atomic_write(path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
+}

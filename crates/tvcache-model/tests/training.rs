@@ -1,0 +1,208 @@
+//! Training: the batched forward equals the inference step, a fixed seed gives the same loss
+//! curve, a resumed run continues the same curve, and a small batch is fitted.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use common::config;
+use tvcache_model::{
+    Batch, Device, NoProbe, Observation, OptimSettings, Tokenizer, Trainer, Vla, VlaConfig,
+    patchify,
+};
+use tvcache_types::{Plan, VisualGrid};
+
+const PROMPTS: [&str; 2] = ["push the block", "open the door"];
+
+fn vla(device: &Device) -> Vla {
+    let grid = VisualGrid::new(2, 3, 4, 2).unwrap();
+    let vla_config = VlaConfig {
+        grid,
+        action_dim: 3,
+        chunk: 2,
+        proprio_dim: 2,
+        action_bounds: Some((vec![-1.0, 0.0, 10.0], vec![1.0, 2.0, 20.0])),
+        gripper_dim: None,
+    };
+    let tok = Tokenizer::from_instructions(PROMPTS);
+    Vla::random(config(), vla_config, tok, 5, device)
+}
+
+fn frames(seed: u8) -> Vec<Vec<u8>> {
+    (0..2)
+        .map(|c| {
+            (0..8 * 12 * 3)
+                .map(|i| (i as u8).wrapping_mul(7 + seed).wrapping_add(seed * 13 + c))
+                .collect()
+        })
+        .collect()
+}
+
+/// Four samples: two scenes × two prompts of equal length, each with its own target chunk.
+fn batch(model: &Vla, samples: &[u8]) -> Batch {
+    let grid = model.config().grid;
+    let mut b = Batch {
+        size: samples.len(),
+        patches: Vec::new(),
+        prompts: Vec::new(),
+        proprio: Some(Vec::new()),
+        targets: Vec::new(),
+    };
+    for &s in samples {
+        let f = frames(s);
+        let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+        b.patches.extend(patchify(&refs, &grid).unwrap());
+        b.prompts.extend(model.encode(PROMPTS[usize::from(s % 2)]));
+        if let Some(p) = b.proprio.as_mut() {
+            p.extend([f32::from(s) * 0.1, -0.2]);
+        }
+        let t = f32::from(s) / 4.0 - 0.5;
+        b.targets.extend([t, -t, 0.5, t * 0.5, 0.0, -0.5]);
+    }
+    b
+}
+
+fn settings(steps: usize) -> OptimSettings {
+    OptimSettings {
+        lr: 3e-3,
+        warmup: 2,
+        steps,
+        final_lr_fraction: 0.1,
+        weight_decay: 0.01,
+        grad_clip: 1.0,
+    }
+}
+
+fn curve(trainer: &mut Trainer, from: usize, to: usize) -> Vec<f32> {
+    (from..to)
+        .map(|s| {
+            let model = trainer.model();
+            let b = batch(model, &[(s % 4) as u8, ((s + 1) % 4) as u8]);
+            trainer.step(&b, s).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn batched_forward_equals_the_inference_step() {
+    let device = Device::flex();
+    let model = vla(&device);
+    let samples = [0u8, 1];
+    let b = batch(&model, &samples);
+    let grid = model.config().grid;
+    let patches = tvcache_model::Tensor::<3>::from_data(
+        tvcache_model::TensorData::new(
+            b.patches.clone(),
+            [2, grid.num_tokens(), grid.patch_values()],
+        ),
+        &device,
+    );
+    let prompt = model.prompt_tensor(&b.prompts, 2, &device).unwrap();
+    let proprio = tvcache_model::Tensor::<3>::from_data(
+        tvcache_model::TensorData::new(b.proprio.clone().unwrap(), [2, 1, 2]),
+        &device,
+    );
+    let embeds = model.embed_batch(patches, prompt, Some(proprio)).unwrap();
+    let predicted: Vec<f32> = model
+        .predict_batch(embeds)
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    for (i, &s) in samples.iter().enumerate() {
+        let f = frames(s);
+        let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+        let prompt = model.encode(PROMPTS[usize::from(s % 2)]);
+        let proprio = [f32::from(s) * 0.1, -0.2];
+        let obs = Observation {
+            frames: &refs,
+            prompt: &prompt,
+            proprio: Some(&proprio),
+        };
+        let mut cache = model.backbone.new_cache(12, None, &device).unwrap();
+        let out = model
+            .step(
+                &obs,
+                &mut Plan::compute_all(4, 12),
+                &mut cache,
+                &mut NoProbe,
+            )
+            .unwrap();
+        let step: Vec<f32> = out
+            .actions
+            .iter()
+            .flat_map(|row| model.normalize(row))
+            .collect();
+        let mine = &predicted[i * 6..(i + 1) * 6];
+        let diff = mine
+            .iter()
+            .zip(&step)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        // The step's actions go through unnormalize ∘ normalize (and a clamp to [-1, 1] that a
+        // random model's outputs may hit): compare inside the bounds only.
+        let inside: Vec<bool> = mine.iter().map(|v| v.abs() < 0.999).collect();
+        assert!(
+            inside.iter().any(|&x| x),
+            "every output saturates: {mine:?}"
+        );
+        let diff_inside = mine
+            .iter()
+            .zip(&step)
+            .zip(&inside)
+            .filter(|(_, ok)| **ok)
+            .map(|((a, b), _)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(
+            diff_inside < 1e-4,
+            "sample {i}: {diff_inside} (all: {diff})"
+        );
+    }
+}
+
+#[test]
+fn a_seed_gives_one_loss_curve_and_resume_continues_it() {
+    let device = Trainer::device(Device::flex());
+    let mut a = Trainer::new(vla(&device), settings(12));
+    let straight = curve(&mut a, 0, 12);
+    let mut b = Trainer::new(vla(&device), settings(12));
+    assert_eq!(curve(&mut b, 0, 12), straight, "same seed, same curve");
+
+    // Interrupt after 6 steps: save weights and optimizer, load both, go on.
+    let dir = std::env::temp_dir().join(format!("tvcache-train-{}", std::process::id()));
+    let mut c = Trainer::new(vla(&device), settings(12));
+    let first = curve(&mut c, 0, 6);
+    c.model().save(&dir).unwrap();
+    c.save_optimizer(&dir.join("optimizer.bpk")).unwrap();
+    drop(c);
+    let loaded = Vla::load(&dir, &device).unwrap();
+    let mut d = Trainer::new(loaded, settings(12));
+    d.load_optimizer(&dir.join("optimizer.bpk")).unwrap();
+    let second = curve(&mut d, 6, 12);
+    let resumed: Vec<f32> = first.into_iter().chain(second).collect();
+    for (s, (x, y)) in straight.iter().zip(&resumed).enumerate() {
+        assert!((x - y).abs() < 1e-5, "step {s}: {x} vs {y}");
+    }
+    // Without the optimizer state the curve would differ: the check above can fail.
+    let mut e = Trainer::new(Vla::load(&dir, &device).unwrap(), settings(12));
+    let fresh = curve(&mut e, 6, 12);
+    assert!(
+        fresh
+            .iter()
+            .zip(&straight[6..])
+            .any(|(x, y)| (x - y).abs() > 1e-4),
+        "fresh moments should change the curve: {fresh:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn training_fits_a_small_batch() {
+    let device = Trainer::device(Device::flex());
+    let mut t = Trainer::new(vla(&device), settings(150));
+    let fixed = batch(t.model(), &[0, 1, 2, 3]);
+    let before = t.loss(&fixed).unwrap();
+    for s in 0..150 {
+        t.step(&fixed, s).unwrap();
+    }
+    let after = t.loss(&fixed).unwrap();
+    assert!(after < 0.25 * before, "loss {before} → {after}");
+}

@@ -1,0 +1,107 @@
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::chart::{
+    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, drawable, integer_label, tick_formatter,
+};
+use crate::text::FAMILY;
+use crate::{Chart, VizError};
+
+/// Colour of ordinary bars: Okabe–Ito sky blue.
+const PLAIN: RGBColor = PALETTE[5];
+/// Colour of highlighted bars: Okabe–Ito vermillion, which stays apart from sky blue for every
+/// kind of colour blindness.
+const HIGHLIGHT: RGBColor = PALETTE[1];
+/// Half the width of a bar, in x units (one unit per bar): a fifth of the slot stays blank.
+const HALF_WIDTH: f64 = 0.4;
+
+/// The data of a bar chart, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Bars {
+    values: Vec<f64>,
+    highlighted: Vec<bool>,
+    highlight_label: String,
+}
+
+impl Bars {
+    pub(crate) fn new(
+        values: &[f64],
+        highlighted: &[usize],
+        highlight_label: &str,
+    ) -> Result<Self, VizError> {
+        if values.is_empty() {
+            return Err(VizError::Empty {
+                name: "values".into(),
+            });
+        }
+        let mut marked = vec![false; values.len()];
+        for &i in highlighted {
+            let slot = marked.get_mut(i).ok_or(VizError::Index {
+                field: "highlighted",
+                index: i,
+                len: values.len(),
+            })?;
+            *slot = true;
+        }
+        Ok(Bars {
+            values: values.to_vec(),
+            highlighted: marked,
+            highlight_label: highlight_label.to_string(),
+        })
+    }
+
+    pub(crate) fn draw<DB: DrawingBackend>(
+        &self,
+        chart: &Chart,
+        root: &DrawingArea<DB, Shift>,
+    ) -> Result<(), VizError> {
+        let n = self.values.len();
+        let (y_lo, y_hi) = axis_range(self.values.iter().copied(), true);
+        let mut ctx = chart
+            .builder(root)
+            .build_cartesian_2d(-0.5..n as f64 - 0.5, y_lo..y_hi)
+            .map_err(backend)?;
+        ctx.configure_mesh()
+            .disable_x_mesh()
+            .x_labels(n.min(16))
+            .x_label_formatter(&integer_label)
+            .y_label_formatter(&tick_formatter(y_lo, y_hi))
+            .x_desc(chart.x_label.as_str())
+            .y_desc(chart.y_label.as_str())
+            .label_style((FAMILY, LABEL_SIZE))
+            .axis_desc_style((FAMILY, DESC_SIZE))
+            .draw()
+            .map_err(backend)?;
+
+        let bar = |i: usize, color: RGBColor| {
+            let x = i as f64;
+            Rectangle::new(
+                [(x - HALF_WIDTH, 0.0), (x + HALF_WIDTH, self.values[i])],
+                color.filled(),
+            )
+        };
+        let finite = |i: &usize| drawable(self.values[*i]);
+        let plain = (0..n).filter(|i| !self.highlighted[*i]).filter(finite);
+        let marked: Vec<usize> = (0..n).filter(|i| self.highlighted[*i]).collect();
+        let anno = ctx
+            .draw_series(plain.map(|i| bar(i, PLAIN)))
+            .map_err(backend)?;
+        if !marked.is_empty() {
+            anno.label("others").legend(move |(x, y)| {
+                Rectangle::new([(x, y - 5), (x + 12, y + 5)], PLAIN.filled())
+            });
+            ctx.draw_series(marked.into_iter().filter(finite).map(|i| bar(i, HIGHLIGHT)))
+                .map_err(backend)?
+                .label(self.highlight_label.as_str())
+                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], HIGHLIGHT.filled()));
+            ctx.configure_series_labels()
+                .label_font((FAMILY, LABEL_SIZE))
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::UpperRight)
+                .draw()
+                .map_err(backend)?;
+        }
+        Ok(())
+    }
+}

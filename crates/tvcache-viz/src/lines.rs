@@ -1,0 +1,108 @@
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::chart::{DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, drawable, tick_formatter};
+use crate::text::FAMILY;
+use crate::{Chart, Series, VerticalMarker, VizError};
+
+/// Grey of the vertical markers, lighter than the data so it reads as annotation.
+const MARKER: RGBColor = RGBColor(0x80, 0x80, 0x80);
+/// Radius of the dot on every point, so that a one-point series is still visible.
+const DOT_RADIUS: u32 = 3;
+
+/// The data of a line chart, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Lines {
+    series: Vec<Series>,
+    markers: Vec<VerticalMarker>,
+}
+
+impl Lines {
+    pub(crate) fn new(series: &[Series], markers: &[VerticalMarker]) -> Result<Self, VizError> {
+        if series.is_empty() {
+            return Err(VizError::Empty {
+                name: "series".into(),
+            });
+        }
+        if let Some(s) = series.iter().find(|s| s.points.is_empty()) {
+            return Err(VizError::Empty {
+                name: s.name.clone(),
+            });
+        }
+        Ok(Lines {
+            series: series.to_vec(),
+            markers: markers.to_vec(),
+        })
+    }
+
+    pub(crate) fn draw<DB: DrawingBackend>(
+        &self,
+        chart: &Chart,
+        root: &DrawingArea<DB, Shift>,
+    ) -> Result<(), VizError> {
+        let points = || self.series.iter().flat_map(|s| s.points.iter());
+        let xs = points()
+            .filter(|p| drawable(p.1))
+            .map(|p| p.0)
+            .chain(self.markers.iter().map(|m| m.x));
+        let (x_lo, x_hi) = axis_range(xs, false);
+        let (y_lo, y_hi) = axis_range(points().filter(|p| drawable(p.0)).map(|p| p.1), false);
+        let mut ctx = chart
+            .builder(root)
+            .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
+            .map_err(backend)?;
+        ctx.configure_mesh()
+            .x_label_formatter(&tick_formatter(x_lo, x_hi))
+            .y_label_formatter(&tick_formatter(y_lo, y_hi))
+            .x_desc(chart.x_label.as_str())
+            .y_desc(chart.y_label.as_str())
+            .label_style((FAMILY, LABEL_SIZE))
+            .axis_desc_style((FAMILY, DESC_SIZE))
+            .draw()
+            .map_err(backend)?;
+
+        for marker in self.markers.iter().filter(|m| drawable(m.x)) {
+            ctx.draw_series(DashedLineSeries::new(
+                [(marker.x, y_lo), (marker.x, y_hi)],
+                6,
+                4,
+                MARKER.stroke_width(1),
+            ))
+            .map_err(backend)?;
+            let style = TextStyle::from((FAMILY, LABEL_SIZE).into_font()).color(&MARKER);
+            ctx.draw_series(std::iter::once(
+                EmptyElement::at((marker.x, y_hi)) + Text::new(marker.label.clone(), (4, 4), style),
+            ))
+            .map_err(backend)?;
+        }
+
+        for (i, s) in self.series.iter().enumerate() {
+            let color = PALETTE[i % PALETTE.len()];
+            let finite = |p: &&(f64, f64)| drawable(p.0) && drawable(p.1);
+            // A NaN breaks the curve: each run of finite points is its own polyline.
+            for run in s.points.split(|p| !(drawable(p.0) && drawable(p.1))) {
+                if run.len() > 1 {
+                    ctx.draw_series(LineSeries::new(run.iter().copied(), color.stroke_width(2)))
+                        .map_err(backend)?;
+                }
+            }
+            ctx.draw_series(
+                s.points
+                    .iter()
+                    .filter(finite)
+                    .map(|p| Circle::new(*p, DOT_RADIUS, color.filled())),
+            )
+            .map_err(backend)?
+            .label(s.name.as_str())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
+        }
+        ctx.configure_series_labels()
+            .label_font((FAMILY, LABEL_SIZE))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(backend)?;
+        Ok(())
+    }
+}
