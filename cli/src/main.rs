@@ -7,6 +7,7 @@ mod export;
 mod flops;
 mod init_model;
 mod merge;
+mod plots;
 mod progress;
 mod proxy;
 mod replay;
@@ -17,6 +18,7 @@ mod summary;
 mod sweep;
 mod tables;
 mod train;
+mod viz;
 
 use std::process::ExitCode;
 
@@ -50,6 +52,8 @@ enum Command {
     Eval(evaluate::EvalArgs),
     /// Train a policy by behaviour cloning on recorded episodes (resumable).
     Train(train::TrainArgs),
+    /// Pictures of one episode: which patches a method reused, recomputed or dropped and why.
+    Viz(viz::VizArgs),
 }
 
 fn main() -> ExitCode {
@@ -70,6 +74,7 @@ fn main() -> ExitCode {
         Command::InitModel(args) => init_model::run(&args),
         Command::Train(args) => train::run(&args),
         Command::Eval(args) => evaluate::run(&args),
+        Command::Viz(args) => viz::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

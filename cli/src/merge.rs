@@ -1,5 +1,5 @@
 //! `tvcache merge`: joins the `results.jsonl` of sweep shards into one, in grid order, and
-//! writes the tables.
+//! writes the tables and the plots.
 
 use std::path::PathBuf;
 
@@ -8,7 +8,7 @@ use clap::Args;
 
 use crate::results::{self, DirLock, Entry, RESULTS_FILE, first_difference};
 use crate::sweep::print_tables;
-use crate::tables;
+use crate::{plots, tables};
 
 /// Arguments of `merge`.
 #[derive(Debug, Args, Clone)]
@@ -82,11 +82,14 @@ pub fn run(args: &MergeArgs) -> Result<()> {
     let path = args.out.join(RESULTS_FILE);
     results::write_sorted(&path, &mut merged)?;
     let written = tables::write(&args.out.join("tables"), &merged)?;
+    let plotted = plots::write(&args.out.join(plots::DIR), &merged)?;
     println!(
         "tvcache merge: {} cells from {} directories into {}",
         merged.len(),
         args.inputs.len(),
         path.display()
     );
-    print_tables(&written)
+    print_tables(&written)?;
+    plots::print(&plotted);
+    Ok(())
 }

@@ -6,7 +6,8 @@
 //! (it does not depend on the method). Each finished cell is appended to `OUT/results.jsonl`
 //! ([`crate::results`]) and its per-step records written to `OUT/cells/`; a sweep that starts
 //! on an existing directory skips the cells already there with the same configuration. At the
-//! end the file is put in grid order and the tables are written to `OUT/tables/`.
+//! end the file is put in grid order, the tables are written to `OUT/tables/` and the plots to
+//! `OUT/plots/`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -16,12 +17,12 @@ use clap::Args;
 use tvcache_methods::Method;
 use tvcache_types::Retention;
 
-use crate::progress;
 use crate::results::{self, Cell, CellResult, DirLock, RESULTS_FILE, first_difference};
 use crate::run::{Report, RunConfig, write_json};
 use crate::session::{ReplayArgs, Session};
 use crate::summary::per_layer_share;
 use crate::tables;
+use crate::{plots, progress};
 
 /// Arguments of `sweep`.
 #[derive(Debug, Args, Clone)]
@@ -202,6 +203,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         results::write_sorted(&path, &mut all)?;
     }
     let written = tables::write(&out.join("tables"), &all)?;
+    let plotted = plots::write(&out.join(plots::DIR), &all)?;
     println!(
         "tvcache sweep: {} of {} cells run ({} already in {}), {:.1} s",
         pending.len(),
@@ -210,7 +212,9 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         path.display(),
         started.elapsed().as_secs_f64()
     );
-    print_tables(&written)
+    print_tables(&written)?;
+    plots::print(&plotted);
+    Ok(())
 }
 
 /// Prints the main table and lists every table file written.

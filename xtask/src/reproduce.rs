@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use serde_json::Value;
 
 use crate::{cargo, cargo_stdout, check_generated, flops_tables};
@@ -42,8 +42,25 @@ fn tvcache<'a>(args: &[&'a str]) -> Vec<&'a str> {
     all
 }
 
+/// The fixture episodes `tvcache viz` draws into `docs/results/figures/<name>/`, with the flags
+/// of the drawing: TVCache beside VLA-Cache at the middle retention of the grid, at one step
+/// after the arm has started to move, 2× (the per-step pictures of one episode and its GIFs are
+/// about 2 MB; more episodes or steps would weigh on the repository for little more insight).
+const VIZ: &[(&str, &str)] = &[("reach", "fixtures/episodes/reach/ep_100")];
+const VIZ_FLAGS: [&str; 8] = [
+    "--method",
+    "tvcache,vla-cache",
+    "--retention",
+    "0.25",
+    "--steps",
+    "6",
+    "--scale",
+    "2",
+];
+
 /// Regenerates `docs/results/` from a sweep of the bundled fixtures with the bundled model, or
-/// with `check` compares a fresh generation's deterministic files with it.
+/// with `check` compares a fresh generation's deterministic files with it. The sweep's plots and
+/// `tvcache viz`'s pictures of the [`VIZ`] episodes go to `docs/results/figures/`.
 pub fn reproduce(root: &Path, check: bool) -> Result<()> {
     let scratch =
         Scratch(std::env::temp_dir().join(format!("tvcache-reproduce-{}", std::process::id())));
@@ -99,10 +116,23 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
         let path = tables.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
     }
+    let figures = scratch.0.join("figures");
+    copy_files(&scratch.0.join("plots"), &figures)?;
+    for (name, episode) in VIZ {
+        let out = figures.join(name).to_string_lossy().into_owned();
+        let mut args = vec!["viz", "--episodes", episode, "--model", "fixtures/model"];
+        args.extend_from_slice(&VIZ_FLAGS);
+        args.extend_from_slice(&["--out", &out]);
+        cargo(root, &tvcache(&args))?;
+    }
+    let index = figures.join("README.md");
+    std::fs::write(&index, figures_index(&figures)?)
+        .with_context(|| format!("writing {}", index.display()))?;
 
     let docs = root.join("docs").join("results");
+    let docs_figures = docs.join(FIGURES);
     if check {
-        let n = check_generated(&docs, &tables)?;
+        let n = check_generated(&docs, &tables)? + check_tree(&docs_figures, &figures)?;
         println!(
             "docs/results: {n} deterministic files match a fresh run (sweep {wall:.0} s; timing files not checked)"
         );
@@ -132,10 +162,181 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
         names.push(name);
     }
     names.sort();
+    // The figures directory is generated as a whole: replaced as a whole.
+    if docs_figures.exists() {
+        std::fs::remove_dir_all(&docs_figures)
+            .with_context(|| format!("removing {}", docs_figures.display()))?;
+    }
+    let pictures = copy_tree(&figures, &docs_figures)?;
     println!(
-        "docs/results: {} files regenerated ({}); sweep wall time {wall:.0} s",
+        "docs/results: {} files regenerated ({}) and {pictures} in {FIGURES}/; sweep wall time {wall:.0} s",
         names.len(),
         names.join(", ")
     );
     Ok(())
+}
+
+/// The pictures' directory inside `docs/results/`.
+const FIGURES: &str = "figures";
+
+/// Copies the regular, non-hidden files of `from` (if it exists) into `to`, created.
+fn copy_files(from: &Path, to: &Path) -> Result<usize> {
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
+    if !from.is_dir() {
+        return Ok(0);
+    }
+    let mut n = 0;
+    for entry in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
+        let entry = entry.with_context(|| format!("reading {}", from.display()))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if entry.file_type().is_ok_and(|t| t.is_file()) && !name.starts_with('.') {
+            std::fs::copy(entry.path(), to.join(&name))
+                .with_context(|| format!("copying {name} to {}", to.display()))?;
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// The subdirectories of `dir`, sorted (none when it does not exist).
+fn subdirs(dir: &Path) -> Result<Vec<String>> {
+    let mut names = Vec::new();
+    if !dir.is_dir() {
+        return Ok(names);
+    }
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let entry = entry.with_context(|| format!("reading {}", dir.display()))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if entry.file_type().is_ok_and(|t| t.is_dir()) && !name.starts_with('.') {
+            names.push(name);
+        }
+    }
+    names.sort();
+    Ok(names)
+}
+
+/// [`copy_files`] of `from` and of each of its subdirectories (one level, as `figures/` is laid
+/// out); returns the number of files copied.
+fn copy_tree(from: &Path, to: &Path) -> Result<usize> {
+    let mut n = copy_files(from, to)?;
+    for sub in subdirs(from)? {
+        n += copy_files(&from.join(&sub), &to.join(&sub))?;
+    }
+    Ok(n)
+}
+
+/// [`check_generated`] on `figures/` and on each of its subdirectories, which must be the same
+/// on both sides.
+fn check_tree(committed: &Path, fresh: &Path) -> Result<usize> {
+    let hint = "run `cargo xtask reproduce` and commit the result";
+    if !committed.is_dir() {
+        bail!(
+            "{}: missing, but generated now ({hint})",
+            committed.display()
+        );
+    }
+    let mut n = check_generated(committed, fresh)?;
+    let (ours, theirs) = (subdirs(fresh)?, subdirs(committed)?);
+    if let Some(stale) = theirs.iter().find(|d| !ours.contains(d)) {
+        bail!(
+            "{}: no longer generated ({hint})",
+            committed.join(stale).display()
+        );
+    }
+    for sub in &ours {
+        let there = committed.join(sub);
+        if !there.is_dir() {
+            bail!("{}: missing, but generated now ({hint})", there.display());
+        }
+        n += check_generated(&there, &fresh.join(sub))?;
+    }
+    Ok(n)
+}
+
+/// `figures/README.md`: links to the sweep's plots and to each drawn episode's `index.md`.
+fn figures_index(figures: &Path) -> Result<String> {
+    let mut text = format!(
+        "<!-- {} -->\n\n# Figures\n\nThe sweep's plots (`tvcache sweep` writes them to `OUT/plots/`) and `tvcache viz`'s pictures of fixture episodes (docs/method.md, \"Pictures\"). Plots named `*_timing` hold timings and are not checked by `cargo xtask reproduce --check`.\n\n## Sweep\n\n",
+        "generated by `cargo xtask reproduce`, do not edit"
+    );
+    let mut plots: Vec<String> = std::fs::read_dir(figures)
+        .with_context(|| format!("reading {}", figures.display()))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".png"))
+        .collect();
+    plots.sort();
+    for name in &plots {
+        let stem = name.trim_end_matches(".png");
+        text += &format!("- `{stem}` ([SVG]({stem}.svg))\n\n  ![{stem}]({name})\n");
+    }
+    text += "\n## Episodes\n\n";
+    for (name, episode) in VIZ {
+        text += &format!(
+            "- [`{name}/`]({name}/index.md): `{episode}`, `tvcache viz {}`\n",
+            VIZ_FLAGS.join(" ")
+        );
+    }
+    Ok(text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("xtask-tree-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    /// `figures/` with a plot, a timing plot and one episode's pictures.
+    fn figures(dir: &Path) {
+        for (path, text) in [
+            ("fidelity_vs_retention.svg", "<svg>1</svg>\n"),
+            ("routing_overhead_timing.svg", "<svg>0.25 ms</svg>\n"),
+            ("reach/index.md", "# reach\n"),
+            ("reach/step_006_tvcache.json", "{\"t\": 6}\n"),
+        ] {
+            let path = dir.join(path);
+            std::fs::create_dir_all(path.parent().expect("has a parent")).expect("mkdir");
+            std::fs::write(path, text).expect("write");
+        }
+    }
+
+    /// Copies a fresh tree, lets `edit` change the copy, and checks the outcome.
+    fn check(name: &str, edit: impl FnOnce(&Path), expected: Result<usize, &str>) {
+        let (fresh, committed) = (scratch(&format!("{name}-f")), scratch(&format!("{name}-c")));
+        figures(&fresh);
+        assert_eq!(copy_tree(&fresh, &committed).expect("copies"), 4);
+        edit(&committed);
+        match (check_tree(&committed, &fresh), expected) {
+            (Ok(n), Ok(m)) => assert_eq!(n, m, "{name}"),
+            (Err(e), Err(needle)) => {
+                let msg = format!("{e:#}");
+                assert!(msg.contains(needle), "{name}: {needle:?} not in {msg}");
+            }
+            (got, _) => panic!("{name}: unexpected {got:?}"),
+        }
+        let _ = std::fs::remove_dir_all(&fresh);
+        let _ = std::fs::remove_dir_all(&committed);
+    }
+
+    #[test]
+    fn figures_are_checked_one_level_deep_and_timing_plots_never() {
+        check("same", |_| {}, Ok(3));
+        let timing =
+            |c: &Path| std::fs::write(c.join("routing_overhead_timing.svg"), "x\n").expect("write");
+        check("timing", timing, Ok(3));
+        let edited = |c: &Path| {
+            std::fs::write(c.join("reach/step_006_tvcache.json"), "{\"t\": 7}\n").expect("write")
+        };
+        check("edited", edited, Err("step_006_tvcache.json line 1"));
+        let gone = |c: &Path| std::fs::remove_dir_all(c.join("reach")).expect("remove");
+        check("missing", gone, Err("reach: missing"));
+        let stale = |c: &Path| std::fs::create_dir_all(c.join("push")).expect("mkdir");
+        check("stale", stale, Err("push: no longer generated"));
+        let nothing = |c: &Path| std::fs::remove_dir_all(c).expect("remove");
+        check("absent", nothing, Err("missing, but generated now"));
+    }
 }

@@ -317,7 +317,7 @@ impl Vla {
                 expected: format!("ids below {vocab}"),
             });
         }
-        if batch == 0 || ids.len() % batch != 0 {
+        if batch == 0 || !ids.len().is_multiple_of(batch) {
             return Err(ModelError::Shape {
                 what: "prompt",
                 got: format!("{} ids", ids.len()),
