@@ -5,10 +5,12 @@ use std::time::{Duration, Instant};
 
 use ndarray::{Array2, Array3, ArrayView2};
 use tvcache_methods::{
-    FastV, Method, MethodsError, Needs, Pruning, SparseVlm, apply_drops, divprune,
+    FastV, Method, MethodsError, Needs, PreviousStep, Pruning, Routed, Router, SparseVlm,
+    apply_drops, divprune,
 };
 use tvcache_model::{CaptureRequest, LayerAttention, ModelError, Probe};
-use tvcache_types::{Fate, Plan, Retention};
+use tvcache_similarity::Frame;
+use tvcache_types::{Fate, Plan, Retention, TextVisionAttention};
 
 /// Attention kept from one step for routing the next.
 #[derive(Debug, Default)]
@@ -19,6 +21,31 @@ pub struct Captured {
     pub head_mean: Vec<Array2<f32>>,
     /// VLA-Cache's full-attention entropy of every layer.
     pub full_entropy: Vec<f32>,
+}
+
+impl Captured {
+    /// Routes the current step with `router`, reading this capture of the previous step
+    /// together with that step's frames.
+    pub fn route_next(
+        &self,
+        router: &Router,
+        previous: &[Frame<'_>],
+        current: &[Frame<'_>],
+    ) -> anyhow::Result<Routed> {
+        let per_head = self
+            .per_head
+            .as_ref()
+            .map(|a| TextVisionAttention::new(a.view()))
+            .transpose()?;
+        let means: Vec<ArrayView2<'_, f32>> = self.head_mean.iter().map(|a| a.view()).collect();
+        let step = PreviousStep {
+            frames: previous,
+            per_head,
+            head_mean: (!means.is_empty()).then_some(means.as_slice()),
+            full_entropy: (!self.full_entropy.is_empty()).then_some(self.full_entropy.as_slice()),
+        };
+        Ok(router.route(Some(&step), current)?)
+    }
 }
 
 /// A pruning baseline's decision, set up once per replay for the model's depth, visual tokens

@@ -13,13 +13,12 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use ndarray::ArrayView2;
 use serde::Serialize;
 use tvcache_episodes::Episode;
-use tvcache_methods::{PreviousStep, Router};
+use tvcache_methods::Router;
 use tvcache_model::{Device, KvCache, NoProbe, Observation, Vla};
 use tvcache_similarity::Frame;
-use tvcache_types::{Fate, Plan, TextVisionAttention};
+use tvcache_types::{Fate, Plan};
 
 use crate::capture::{CaptureProbe, Captured, Pruner};
 use crate::proxy::{MatchRule, matches, normalized_l1};
@@ -217,21 +216,7 @@ impl<'m> Replayer<'m> {
                         .map(|f| Frame::new(h, w, f))
                         .collect::<Result<_, _>>()
                         .context("previous frame")?;
-                    let per_head = captured
-                        .per_head
-                        .as_ref()
-                        .map(|a| TextVisionAttention::new(a.view()))
-                        .transpose()?;
-                    let means: Vec<ArrayView2<'_, f32>> =
-                        captured.head_mean.iter().map(|a| a.view()).collect();
-                    let step = PreviousStep {
-                        frames: &prev,
-                        per_head,
-                        head_mean: (!means.is_empty()).then_some(means.as_slice()),
-                        full_entropy: (!captured.full_entropy.is_empty())
-                            .then_some(captured.full_entropy.as_slice()),
-                    };
-                    self.router.route(Some(&step), &current)?
+                    captured.route_next(&self.router, &prev, &current)?
                 }
             };
             let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();

@@ -9,12 +9,12 @@
 //! So its sets and per-layer counts equal `tvcache run`'s, which `cli/tests/viz.rs` checks.
 
 use anyhow::{Context, Result};
-use ndarray::{Array3, ArrayView2};
+use ndarray::Array3;
 use tvcache_episodes::Episode;
-use tvcache_methods::{Method, Outcome, PreviousStep, Router, RouterConfig, RoutingStats};
+use tvcache_methods::{Method, Outcome, Router, RouterConfig, RoutingStats};
 use tvcache_model::{Device, Observation, Vla};
 use tvcache_similarity::{Frame, patch_similarity};
-use tvcache_types::{Fate, Plan, Retention, TextVisionAttention};
+use tvcache_types::{Fate, Plan, Retention};
 use tvcache_viz::PatchClass;
 
 use crate::capture::{CaptureProbe, Captured, Pruner};
@@ -76,21 +76,7 @@ pub fn trace(
                     .map(|f| Frame::new(h, w, f))
                     .collect::<Result<_, _>>()
                     .context("previous frame")?;
-                let per_head = captured
-                    .per_head
-                    .as_ref()
-                    .map(|a| TextVisionAttention::new(a.view()))
-                    .transpose()?;
-                let means: Vec<ArrayView2<'_, f32>> =
-                    captured.head_mean.iter().map(|a| a.view()).collect();
-                let step = PreviousStep {
-                    frames: &prev,
-                    per_head,
-                    head_mean: (!means.is_empty()).then_some(means.as_slice()),
-                    full_entropy: (!captured.full_entropy.is_empty())
-                        .then_some(captured.full_entropy.as_slice()),
-                };
-                let routed = router.route(Some(&step), &current)?;
+                let routed = captured.route_next(router, &prev, &current)?;
                 // The similarities the router ranked by, to tell a patch that changed from one
                 // that stayed but did not fit the static budget.
                 let similarity = match routed.stats.outcome {

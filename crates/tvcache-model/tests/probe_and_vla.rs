@@ -4,9 +4,9 @@
 
 use tvcache_model::{
     CaptureRequest, Device, Init, LayerAttention, Llama, ModelError, NoProbe, Observation, Probe,
-    Tensor, TensorData, Tokenizer, Vla, VlaConfig,
+    Tensor, TensorData, Vla,
 };
-use tvcache_types::{Plan, VisualGrid};
+use tvcache_types::Plan;
 
 mod common;
 
@@ -180,17 +180,7 @@ fn a_hook_that_drops_equals_the_same_drops_planned_ahead() {
 }
 
 fn vla() -> Vla {
-    let grid = VisualGrid::new(2, 3, 4, 2).unwrap();
-    let vla_config = VlaConfig {
-        grid,
-        action_dim: 3,
-        chunk: 2,
-        proprio_dim: 2,
-        action_bounds: Some((vec![-1.0, 0.0, 10.0], vec![1.0, 2.0, 20.0])),
-        gripper_dim: None,
-    };
-    let tok = Tokenizer::from_instructions(["push the block"]);
-    Vla::random(config(), vla_config, tok, 5, &Device::flex())
+    common::vla(&["push the block"], &Device::flex())
 }
 
 fn frames(seed: u8) -> Vec<Vec<u8>> {

@@ -4,27 +4,13 @@
 
 mod common;
 
-use common::config;
-use tvcache_model::{
-    Batch, Device, NoProbe, Observation, OptimSettings, Tokenizer, Trainer, Vla, VlaConfig,
-    patchify,
-};
-use tvcache_types::{Plan, VisualGrid};
+use tvcache_model::{Batch, Device, NoProbe, Observation, OptimSettings, Trainer, Vla, patchify};
+use tvcache_types::Plan;
 
 const PROMPTS: [&str; 2] = ["push the block", "open the door"];
 
 fn vla(device: &Device) -> Vla {
-    let grid = VisualGrid::new(2, 3, 4, 2).unwrap();
-    let vla_config = VlaConfig {
-        grid,
-        action_dim: 3,
-        chunk: 2,
-        proprio_dim: 2,
-        action_bounds: Some((vec![-1.0, 0.0, 10.0], vec![1.0, 2.0, 20.0])),
-        gripper_dim: None,
-    };
-    let tok = Tokenizer::from_instructions(PROMPTS);
-    Vla::random(config(), vla_config, tok, 5, device)
+    common::vla(&PROMPTS, device)
 }
 
 fn frames(seed: u8) -> Vec<Vec<u8>> {

@@ -2,8 +2,8 @@
 
 #![allow(dead_code)]
 
-use tvcache_model::LlamaConfig;
-use tvcache_types::TokenLayout;
+use tvcache_model::{Device, LlamaConfig, Tokenizer, Vla, VlaConfig};
+use tvcache_types::{TokenLayout, VisualGrid};
 
 /// 4 layers, d = 32, 4 query heads over 2 key/value heads (grouped-query attention).
 pub fn config() -> LlamaConfig {
@@ -30,3 +30,19 @@ pub const LAYOUT: TokenLayout = TokenLayout {
     proprio: 1,
     action: 3,
 };
+
+/// A policy on [`config`]'s backbone: two cameras of 2×3 patches of 4 px, 3 action dimensions
+/// with bounds, chunks of 2, 2 proprio values, the vocabulary of `instructions`.
+pub fn vla(instructions: &[&str], device: &Device) -> Vla {
+    let grid = VisualGrid::new(2, 3, 4, 2).unwrap();
+    let vla_config = VlaConfig {
+        grid,
+        action_dim: 3,
+        chunk: 2,
+        proprio_dim: 2,
+        action_bounds: Some((vec![-1.0, 0.0, 10.0], vec![1.0, 2.0, 20.0])),
+        gripper_dim: None,
+    };
+    let tok = Tokenizer::from_instructions(instructions.iter().copied());
+    Vla::random(config(), vla_config, tok, 5, device)
+}
