@@ -2,7 +2,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::chart::{
-    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, drawable, integer_label, tick_formatter,
+    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, draw_legend, drawable, integer_label,
+    tick_formatter,
 };
 use crate::text::FAMILY;
 use crate::{Chart, VizError};
@@ -94,13 +95,7 @@ impl Bars {
                 .map_err(backend)?
                 .label(self.highlight_label.as_str())
                 .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], HIGHLIGHT.filled()));
-            ctx.configure_series_labels()
-                .label_font((FAMILY, LABEL_SIZE))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::UpperRight)
-                .draw()
-                .map_err(backend)?;
+            draw_legend(&mut ctx)?;
         }
         Ok(())
     }

@@ -176,6 +176,20 @@ impl Chart {
 const WHITE_RGB: RGBColor = RGBColor(WHITE[0], WHITE[1], WHITE[2]);
 
 /// A plotters error as ours.
+/// The legend of a chart's labelled series: upper right, on a translucent white box with a black
+/// border, in the label font.
+pub(crate) fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    ctx: &mut ChartContext<'a, DB, CT>,
+) -> Result<(), VizError> {
+    ctx.configure_series_labels()
+        .label_font((FAMILY, LABEL_SIZE))
+        .background_style(plotters::style::colors::WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(backend)
+}
+
 pub(crate) fn backend<E: std::fmt::Display>(e: E) -> VizError {
     VizError::Backend(e.to_string())
 }

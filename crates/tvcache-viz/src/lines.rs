@@ -1,7 +1,9 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::chart::{DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, drawable, tick_formatter};
+use crate::chart::{
+    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, draw_legend, drawable, tick_formatter,
+};
 use crate::text::FAMILY;
 use crate::{Chart, Series, VerticalMarker, VizError};
 
@@ -96,13 +98,7 @@ impl Lines {
             .label(s.name.as_str())
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
         }
-        ctx.configure_series_labels()
-            .label_font((FAMILY, LABEL_SIZE))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(backend)?;
+        draw_legend(&mut ctx)?;
         Ok(())
     }
 }

@@ -1,7 +1,9 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::chart::{DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, drawable, tick_formatter};
+use crate::chart::{
+    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, draw_legend, drawable, tick_formatter,
+};
 use crate::text::FAMILY;
 use crate::{Chart, VizError};
 
@@ -116,13 +118,7 @@ impl Stacked {
             .label(name.as_str())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled()));
         }
-        ctx.configure_series_labels()
-            .label_font((FAMILY, LABEL_SIZE))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(backend)?;
+        draw_legend(&mut ctx)?;
         Ok(())
     }
 }
