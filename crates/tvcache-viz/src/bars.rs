@@ -2,8 +2,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::chart::{
-    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, draw_legend, drawable, integer_label,
-    tick_formatter,
+    DESC_SIZE, LABEL_SIZE, LegendEntry, PALETTE, Swatch, axis_range, backend, drawable,
+    integer_label, tick_formatter,
 };
 use crate::text::FAMILY;
 use crate::{Chart, VizError};
@@ -58,8 +58,22 @@ impl Bars {
     ) -> Result<(), VizError> {
         let n = self.values.len();
         let (y_lo, y_hi) = axis_range(self.values.iter().copied(), true);
-        let mut ctx = chart
-            .builder(root)
+        let legend: &[LegendEntry<'_>] = if self.highlighted.contains(&true) {
+            &[
+                LegendEntry {
+                    name: "others",
+                    swatch: Swatch::Block(PLAIN),
+                },
+                LegendEntry {
+                    name: &self.highlight_label,
+                    swatch: Swatch::Block(HIGHLIGHT),
+                },
+            ]
+        } else {
+            &[]
+        };
+        let area = chart.frame(root, legend)?;
+        let mut ctx = Chart::builder(&area)
             .build_cartesian_2d(-0.5..n as f64 - 0.5, y_lo..y_hi)
             .map_err(backend)?;
         ctx.configure_mesh()
@@ -83,20 +97,11 @@ impl Bars {
         };
         let finite = |i: &usize| drawable(self.values[*i]);
         let plain = (0..n).filter(|i| !self.highlighted[*i]).filter(finite);
-        let marked: Vec<usize> = (0..n).filter(|i| self.highlighted[*i]).collect();
-        let anno = ctx
-            .draw_series(plain.map(|i| bar(i, PLAIN)))
+        let marked = (0..n).filter(|i| self.highlighted[*i]).filter(finite);
+        ctx.draw_series(plain.map(|i| bar(i, PLAIN)))
             .map_err(backend)?;
-        if !marked.is_empty() {
-            anno.label("others").legend(move |(x, y)| {
-                Rectangle::new([(x, y - 5), (x + 12, y + 5)], PLAIN.filled())
-            });
-            ctx.draw_series(marked.into_iter().filter(finite).map(|i| bar(i, HIGHLIGHT)))
-                .map_err(backend)?
-                .label(self.highlight_label.as_str())
-                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], HIGHLIGHT.filled()));
-            draw_legend(&mut ctx)?;
-        }
+        ctx.draw_series(marked.map(|i| bar(i, HIGHLIGHT)))
+            .map_err(backend)?;
         Ok(())
     }
 }

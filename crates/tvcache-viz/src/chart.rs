@@ -1,5 +1,6 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::glyph_backend::GlyphBackend;
 use crate::overlay::WHITE;
@@ -159,37 +160,122 @@ impl Chart {
         }
     }
 
-    /// The chart frame every kind shares: caption, margins and label areas.
-    pub(crate) fn builder<'a, 'b, DB: DrawingBackend>(
+    /// The chart frame every kind shares: the caption across the whole width, then, when
+    /// `legend` has entries, a legend column at the right edge (top-aligned with the plot, so
+    /// that it never covers data). Returns the area left for the plot and its axes.
+    pub(crate) fn frame<DB: DrawingBackend>(
         &self,
-        root: &'a DrawingArea<DB, Shift>,
+        root: &DrawingArea<DB, Shift>,
+        legend: &[LegendEntry<'_>],
+    ) -> Result<DrawingArea<DB, Shift>, VizError> {
+        let area = root
+            .titled(&self.title, (FAMILY, CAPTION_SIZE))
+            .map_err(backend)?;
+        let Some(width) = legend_width(root, legend)? else {
+            return Ok(area);
+        };
+        let (area_width, _) = area.dim_in_pixel();
+        let (plot, column) = area.split_horizontally(area_width.saturating_sub(width + MARGIN));
+        draw_legend(&column, legend, width)?;
+        Ok(plot)
+    }
+
+    /// The plot and its axis label areas inside `area` (from [`Chart::frame`]).
+    pub(crate) fn builder<'a, 'b, DB: DrawingBackend>(
+        area: &'a DrawingArea<DB, Shift>,
     ) -> ChartBuilder<'a, 'b, DB> {
-        let mut b = ChartBuilder::on(root);
-        b.caption(&self.title, (FAMILY, CAPTION_SIZE))
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(72);
+        let mut b = ChartBuilder::on(area);
+        b.margin(MARGIN).x_label_area_size(48).y_label_area_size(72);
         b
     }
+}
+
+/// Space around the plot, in pixels.
+const MARGIN: u32 = 16;
+/// Width of the legend's swatch column, in pixels.
+const LEGEND_SWATCH: u32 = 26;
+/// The legend's inner margin, in pixels.
+const LEGEND_MARGIN: u32 = 6;
+/// Height of one legend entry, in pixels.
+const LEGEND_ROW: u32 = LABEL_SIZE + 7;
+
+/// How a legend entry shows its series.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Swatch {
+    /// A stroke, for a curve.
+    Line(RGBColor),
+    /// A filled square, for bars.
+    Block(RGBColor),
+}
+
+/// One entry of a chart's legend.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct LegendEntry<'a> {
+    pub(crate) name: &'a str,
+    pub(crate) swatch: Swatch,
+}
+
+fn label_style() -> TextStyle<'static> {
+    TextStyle::from((FAMILY, LABEL_SIZE).into_font())
+}
+
+/// The legend box's width for these entries (none: no legend), from the label font's measure.
+fn legend_width<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    legend: &[LegendEntry<'_>],
+) -> Result<Option<u32>, VizError> {
+    let style = label_style();
+    let mut widest = None;
+    for entry in legend {
+        let (w, _) = root
+            .estimate_text_size(entry.name, &style)
+            .map_err(backend)?;
+        widest = Some(widest.unwrap_or(0).max(w));
+    }
+    Ok(widest.map(|w| w + LEGEND_SWATCH + 2 * LEGEND_MARGIN))
+}
+
+/// The legend: a white box with a black border at the column's top left, level with the plot's
+/// top edge, one row per entry (swatch, then name).
+fn draw_legend<DB: DrawingBackend>(
+    column: &DrawingArea<DB, Shift>,
+    legend: &[LegendEntry<'_>],
+    width: u32,
+) -> Result<(), VizError> {
+    let top = MARGIN as i32;
+    let (w, m, row) = (width as i32, LEGEND_MARGIN as i32, LEGEND_ROW as i32);
+    let bottom = top + 2 * m + row * legend.len() as i32;
+    let outline = [(0, top), (w - 1, bottom)];
+    column
+        .draw(&Rectangle::new(outline, WHITE_RGB.filled()))
+        .map_err(backend)?;
+    column
+        .draw(&Rectangle::new(outline, BLACK))
+        .map_err(backend)?;
+    let text = label_style().pos(Pos::new(HPos::Left, VPos::Center));
+    for (i, entry) in legend.iter().enumerate() {
+        let y = top + m + row * i as i32 + row / 2;
+        match entry.swatch {
+            Swatch::Line(color) => column.draw(&PathElement::new(
+                [(m, y), (m + LEGEND_SWATCH as i32 - 8, y)],
+                color.stroke_width(2),
+            )),
+            Swatch::Block(color) => column.draw(&Rectangle::new(
+                [(m + 2, y - 5), (m + 14, y + 5)],
+                color.filled(),
+            )),
+        }
+        .map_err(backend)?;
+        column
+            .draw(&Text::new(entry.name, (m + LEGEND_SWATCH as i32, y), &text))
+            .map_err(backend)?;
+    }
+    Ok(())
 }
 
 const WHITE_RGB: RGBColor = RGBColor(WHITE[0], WHITE[1], WHITE[2]);
 
 /// A plotters error as ours.
-/// The legend of a chart's labelled series: upper right, on a translucent white box with a black
-/// border, in the label font.
-pub(crate) fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
-    ctx: &mut ChartContext<'a, DB, CT>,
-) -> Result<(), VizError> {
-    ctx.configure_series_labels()
-        .label_font((FAMILY, LABEL_SIZE))
-        .background_style(plotters::style::colors::WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(backend)
-}
-
 pub(crate) fn backend<E: std::fmt::Display>(e: E) -> VizError {
     VizError::Backend(e.to_string())
 }
@@ -423,6 +509,48 @@ mod tests {
         )
         .unwrap();
         render(&flat, &["flat"]);
+    }
+
+    #[test]
+    fn the_legend_covers_no_data() {
+        const DOT_RIM: u32 = 4;
+        // A curve along the top of the plot runs where a legend inside the plot's upper right
+        // would sit; a second one along the bottom shows the curves' horizontal extent.
+        let chart = Chart::lines(
+            "Legend placement",
+            "x",
+            "y",
+            &[
+                series("vanilla (full-token reference)", &[(0.0, 1.0), (1.0, 1.0)]),
+                series("bottom", &[(0.0, 0.0), (1.0, 0.0)]),
+            ],
+            &[],
+        )
+        .unwrap();
+        let png = render(&chart, &["vanilla (full-token reference)", "bottom"]);
+        let rgb = |c: RGBColor| [c.0, c.1, c.2];
+        let row_of = |c: [u8; 3]| {
+            (0..png.height())
+                .max_by_key(|&y| {
+                    (0..png.width())
+                        .filter(|&x| png.pixel(x, y) == Some(c))
+                        .count()
+                })
+                .unwrap()
+        };
+        let (top, bottom) = (rgb(PALETTE[0]), rgb(PALETTE[1]));
+        let row = row_of(bottom);
+        let xs: Vec<u32> = (0..png.width())
+            .filter(|&x| png.pixel(x, row) == Some(bottom))
+            .collect();
+        let (first, last) = (xs[0], xs[xs.len() - 1]);
+        assert!(last - first > 300, "bottom curve spans {first}..{last}");
+        let row = row_of(top);
+        // The end dots' rims may round a pixel differently on the two rows.
+        let gaps: Vec<u32> = (first + DOT_RIM..=last - DOT_RIM)
+            .filter(|&x| png.pixel(x, row) != Some(top))
+            .collect();
+        assert!(gaps.is_empty(), "top curve covered at x = {gaps:?}");
     }
 
     #[test]

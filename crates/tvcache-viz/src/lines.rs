@@ -1,8 +1,10 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::chart::{
-    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, draw_legend, drawable, tick_formatter,
+    DESC_SIZE, LABEL_SIZE, LegendEntry, PALETTE, Swatch, axis_range, backend, drawable,
+    tick_formatter,
 };
 use crate::text::FAMILY;
 use crate::{Chart, Series, VerticalMarker, VizError};
@@ -49,8 +51,14 @@ impl Lines {
             .chain(self.markers.iter().map(|m| m.x));
         let (x_lo, x_hi) = axis_range(xs, false);
         let (y_lo, y_hi) = axis_range(points().filter(|p| drawable(p.0)).map(|p| p.1), false);
-        let mut ctx = chart
-            .builder(root)
+        let legend: Vec<LegendEntry<'_>> = (self.series.iter().enumerate())
+            .map(|(i, s)| LegendEntry {
+                name: &s.name,
+                swatch: Swatch::Line(PALETTE[i % PALETTE.len()]),
+            })
+            .collect();
+        let area = chart.frame(root, &legend)?;
+        let mut ctx = Chart::builder(&area)
             .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
             .map_err(backend)?;
         ctx.configure_mesh()
@@ -71,9 +79,17 @@ impl Lines {
                 MARKER.stroke_width(1),
             ))
             .map_err(backend)?;
+            // Right of the line, except in the plot's last fifth, where the label would run off
+            // the plot's right edge: there it ends left of the line.
             let style = TextStyle::from((FAMILY, LABEL_SIZE).into_font()).color(&MARKER);
+            let (style, dx) = if marker.x > x_lo + 0.8 * (x_hi - x_lo) {
+                (style.pos(Pos::new(HPos::Right, VPos::Top)), -4)
+            } else {
+                (style, 4)
+            };
             ctx.draw_series(std::iter::once(
-                EmptyElement::at((marker.x, y_hi)) + Text::new(marker.label.clone(), (4, 4), style),
+                EmptyElement::at((marker.x, y_hi))
+                    + Text::new(marker.label.clone(), (dx, 4), style),
             ))
             .map_err(backend)?;
         }
@@ -94,11 +110,8 @@ impl Lines {
                     .filter(finite)
                     .map(|p| Circle::new(*p, DOT_RADIUS, color.filled())),
             )
-            .map_err(backend)?
-            .label(s.name.as_str())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
+            .map_err(backend)?;
         }
-        draw_legend(&mut ctx)?;
         Ok(())
     }
 }

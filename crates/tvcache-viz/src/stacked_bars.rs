@@ -2,7 +2,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::chart::{
-    DESC_SIZE, LABEL_SIZE, PALETTE, axis_range, backend, draw_legend, drawable, tick_formatter,
+    DESC_SIZE, LABEL_SIZE, LegendEntry, PALETTE, Swatch, axis_range, backend, drawable,
+    tick_formatter,
 };
 use crate::text::FAMILY;
 use crate::{Chart, VizError};
@@ -81,8 +82,14 @@ impl Stacked {
         let segments = self.segments();
         let ends = segments.iter().flatten().flat_map(|&(a, b)| [a, b]);
         let (y_lo, y_hi) = axis_range(ends, true);
-        let mut ctx = chart
-            .builder(root)
+        let legend: Vec<LegendEntry<'_>> = (self.components.iter().enumerate())
+            .map(|(c, (name, _))| LegendEntry {
+                name,
+                swatch: Swatch::Block(PALETTE[c % PALETTE.len()]),
+            })
+            .collect();
+        let area = chart.frame(root, &legend)?;
+        let mut ctx = Chart::builder(&area)
             .build_cartesian_2d(-0.5..n as f64 - 0.5, y_lo..y_hi)
             .map_err(backend)?;
         let category = |x: &f64| {
@@ -103,7 +110,7 @@ impl Stacked {
             .axis_desc_style((FAMILY, DESC_SIZE))
             .draw()
             .map_err(backend)?;
-        for (c, ((name, _), segs)) in self.components.iter().zip(&segments).enumerate() {
+        for (c, segs) in segments.iter().enumerate() {
             let color = PALETTE[c % PALETTE.len()];
             ctx.draw_series(segs.iter().enumerate().filter(|(_, s)| s.0 != s.1).map(
                 |(i, &(bottom, top))| {
@@ -114,11 +121,8 @@ impl Stacked {
                     )
                 },
             ))
-            .map_err(backend)?
-            .label(name.as_str())
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled()));
+            .map_err(backend)?;
         }
-        draw_legend(&mut ctx)?;
         Ok(())
     }
 }
