@@ -1,6 +1,7 @@
 //! `tvcache train`: behaviour cloning of a policy on recorded episodes, resumable.
 //!
-//! Every frame of every episode is a sample; its target is the expert's action chunk at the
+//! Episodes recorded as failed (`success: false`) are skipped: they are no demonstrations.
+//! Every frame of every other episode is a sample; its target is the expert's action chunk at the
 //! policy's control rate (`--control-hz`): with 80 Hz recordings and a 20 Hz policy, chunk step
 //! `k` of frame `t` is the action of frame `t + 4k`, so a model trained on 80 Hz frames predicts
 //! the same 0.4 s chunk that a 20 Hz replay executes. Past an episode's end the last action is
@@ -129,7 +130,24 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     if !(args.control_hz.is_finite() && args.control_hz > 0.0) {
         bail!("--control-hz: {} must be positive", args.control_hz);
     }
-    let ds = Dataset::open(&args.episodes)?;
+    let mut ds = Dataset::open(&args.episodes)?;
+    // Behaviour cloning imitates demonstrations of the task: an episode recorded as failed
+    // (`success: false`, e.g. the expert timing out) is not one. Unmarked episodes are kept.
+    let failed = ds.episodes.len();
+    ds.episodes.retain(|e| e.success != Some(false));
+    let failed = failed - ds.episodes.len();
+    if failed > 0 {
+        eprintln!(
+            "{}: skipping {failed} episode(s) recorded with `success: false`",
+            args.episodes.display()
+        );
+    }
+    if ds.episodes.is_empty() {
+        bail!(
+            "{}: no episode to learn from: every one is recorded with `success: false`",
+            args.episodes.display()
+        );
+    }
     let (low, high) = q99_bounds(&ds);
     let config = TrainConfig {
         episodes: args.episodes.clone(),

@@ -20,10 +20,14 @@ const TINY: [&str; 10] = [
 ];
 
 fn train(out: &str, steps: &str, extra: &[&str]) -> std::process::Output {
+    train_on("fixtures/episodes/reach", out, steps, extra)
+}
+
+fn train_on(episodes: &str, out: &str, steps: &str, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "train",
         "--episodes",
-        "fixtures/episodes/reach",
+        episodes,
         "--out",
         out,
         "--steps",
@@ -143,5 +147,62 @@ fn train_rejects_bad_flags_without_writing() {
     let o = train(out.to_str().unwrap(), "4", &["--control-hz", "7"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("fps"), "{}", stderr(&o));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A copy of the bundled reach episodes with `success` set to `false` in the named ones.
+fn reach_with_failures(dir: &std::path::Path, failed: &[&str]) -> std::path::PathBuf {
+    let data = dir.join("data");
+    for ep in ["ep_100", "ep_101"] {
+        let src = common::root().join("fixtures/episodes/reach").join(ep);
+        let dst = data.join(ep);
+        std::fs::create_dir_all(&dst).unwrap();
+        for f in std::fs::read_dir(&src).unwrap() {
+            let f = f.unwrap().path();
+            std::fs::copy(&f, dst.join(f.file_name().unwrap())).unwrap();
+        }
+        if failed.contains(&ep) {
+            let path = dst.join("episode.json");
+            let mut v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            v["success"] = serde_json::Value::Bool(false);
+            std::fs::write(&path, v.to_string()).unwrap();
+        }
+    }
+    data
+}
+
+#[test]
+fn train_skips_failed_episodes_and_refuses_a_dataset_of_only_failures() {
+    let dir = scratch("train-failed");
+    let data = reach_with_failures(&dir, &["ep_101"]);
+    let out = dir.join("run");
+    let o = train_on(data.to_str().unwrap(), out.to_str().unwrap(), "2", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("skipping 1 episode(s)"),
+        "{}",
+        stderr(&o)
+    );
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
+    let kept: Vec<&str> = config["episode_frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e[0].as_str().unwrap())
+        .collect();
+    assert_eq!(kept, ["ep_100"]);
+
+    let all = reach_with_failures(&dir.join("all"), &["ep_100", "ep_101"]);
+    let out = dir.join("none");
+    let o = train_on(all.to_str().unwrap(), out.to_str().unwrap(), "2", &[]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("no episode to learn from"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists(), "nothing written for a refused run");
     let _ = std::fs::remove_dir_all(&dir);
 }
