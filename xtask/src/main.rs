@@ -6,10 +6,14 @@ use std::process::ExitCode;
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    // The workspace root: xtask lives one level below it.
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap_or(Path::new("."));
+    // The workspace root: xtask lives one level below it. Cargo sets CARGO_MANIFEST_DIR when it
+    // runs the binary too; that value wins over the compile-time one, which names the checkout
+    // the binary was built in (another clone sharing the target directory, possibly gone).
+    let manifest_dir = std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(
+        || env!("CARGO_MANIFEST_DIR").into(),
+        std::path::PathBuf::from,
+    );
+    let root = manifest_dir.parent().unwrap_or(Path::new("."));
     let result = match args.as_slice() {
         ["ci"] => xtask::ci(root),
         ["reproduce"] => xtask::reproduce(root, false),

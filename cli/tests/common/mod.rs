@@ -7,9 +7,13 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
-/// The repository root (where the fixtures are).
+/// The repository root (where the fixtures are), from the run-time CARGO_MANIFEST_DIR that
+/// cargo test sets: a test binary reused from another checkout sharing the target directory
+/// still reads this checkout.
 pub fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), PathBuf::from)
+        .join("..")
 }
 
 /// Runs `tvcache args…` in the repository root.

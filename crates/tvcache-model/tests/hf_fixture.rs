@@ -10,7 +10,10 @@ use ndarray_npy::read_npy;
 use tvcache_model::{Device, Tensor, TensorData, load_hf_llama, read_hf_config};
 
 fn fixture(part: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    // The run-time value (cargo test sets it): a test binary reused from another checkout that
+    // shares the target directory still reads this checkout's fixtures.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| env!("CARGO_MANIFEST_DIR").into(), PathBuf::from)
         .join("../../fixtures/hf-tiny-llama")
         .join(part)
 }
