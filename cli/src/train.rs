@@ -133,9 +133,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let mut ds = Dataset::open(&args.episodes)?;
     // Behaviour cloning imitates demonstrations of the task: an episode recorded as failed
     // (`success: false`, e.g. the expert timing out) is not one. Unmarked episodes are kept.
-    let failed = ds.episodes.len();
+    let recorded = ds.episodes.len();
     ds.episodes.retain(|e| e.success != Some(false));
-    let failed = failed - ds.episodes.len();
+    let failed = recorded - ds.episodes.len();
     if failed > 0 {
         eprintln!(
             "{}: skipping {failed} episode(s) recorded with `success: false`",

@@ -51,7 +51,10 @@ impl Lines {
             .chain(self.markers.iter().map(|m| m.x));
         let (x_lo, x_hi) = axis_range(xs, false);
         let (y_lo, y_hi) = axis_range(points().filter(|p| drawable(p.0)).map(|p| p.1), false);
-        let legend: Vec<LegendEntry<'_>> = (self.series.iter().enumerate())
+        let legend: Vec<LegendEntry<'_>> = self
+            .series
+            .iter()
+            .enumerate()
             .map(|(i, s)| LegendEntry {
                 name: &s.name,
                 swatch: Swatch::Line(PALETTE[i % PALETTE.len()]),

@@ -82,7 +82,10 @@ impl Stacked {
         let segments = self.segments();
         let ends = segments.iter().flatten().flat_map(|&(a, b)| [a, b]);
         let (y_lo, y_hi) = axis_range(ends, true);
-        let legend: Vec<LegendEntry<'_>> = (self.components.iter().enumerate())
+        let legend: Vec<LegendEntry<'_>> = self
+            .components
+            .iter()
+            .enumerate()
             .map(|(c, (name, _))| LegendEntry {
                 name,
                 swatch: Swatch::Block(PALETTE[c % PALETTE.len()]),
