@@ -58,6 +58,14 @@ pub struct ModelShape {
     pub gripper_dim: Option<usize>,
 }
 
+impl ModelShape {
+    /// The MLP width m: `--intermediate`, else d · 11008/4096 rounded (LLaMA-2-7B's ratio).
+    pub fn intermediate_size(&self) -> usize {
+        self.intermediate
+            .unwrap_or((self.hidden as f64 * 11008.0 / 4096.0).round() as usize)
+    }
+}
+
 /// Runs the subcommand.
 pub fn run(args: &InitModelArgs) -> Result<()> {
     let ds = Dataset::open(&args.episodes)?;
@@ -133,9 +141,7 @@ pub fn random_model(
     }
     let hf = HfLlamaConfig {
         hidden_size: shape.hidden,
-        intermediate_size: shape
-            .intermediate
-            .unwrap_or((shape.hidden as f64 * 11008.0 / 4096.0).round() as usize),
+        intermediate_size: shape.intermediate_size(),
         num_hidden_layers: shape.layers,
         num_attention_heads: shape.heads,
         num_key_value_heads: Some(shape.kv_heads),

@@ -230,7 +230,7 @@ impl Session {
 }
 
 /// The dataset must be what the model sees: frame size, cameras, action and proprio widths.
-fn check_fits(model: &Vla, dataset: &Dataset) -> Result<()> {
+pub(crate) fn check_fits(model: &Vla, dataset: &Dataset) -> Result<()> {
     let cfg = model.config();
     let (h, w) = cfg.grid.image_size();
     for ep in &dataset.episodes {

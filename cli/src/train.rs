@@ -11,6 +11,11 @@
 //! samples within the groups and the batches across them, from the seed and the epoch alone,
 //! so the batch of every step is known in advance and a resumed run sees the same batches.
 //!
+//! With `--init` the run starts from a trained policy's weights instead of random ones
+//! (fine-tuning): the shape flags must describe that policy, its action bounds and tokenizer are
+//! kept (so its normalised targets mean what they meant), and the optimizer starts afresh with
+//! this command's schedule.
+//!
 //! Files in `--out`: `train.json` (the whole configuration, written first), `loss.csv` (one line
 //! per step, synced at every checkpoint), `checkpoints/step-NNNNNN/` (weights, `optimizer.bpk`)
 //! with `checkpoints/latest.json` naming the newest, and `model/` (the final policy, with
@@ -64,6 +69,9 @@ pub struct TrainArgs {
     /// Steps between checkpoints.
     #[arg(long, default_value_t = 250)]
     checkpoint_every: usize,
+    /// Start from this trained policy's weights instead of random ones (fine-tuning).
+    #[arg(long, value_name = "MODEL_DIR")]
+    init: Option<PathBuf>,
     /// Continue from the newest checkpoint in --out.
     #[arg(long)]
     resume: bool,
@@ -97,6 +105,9 @@ pub struct TrainConfig {
     pub action_high: Vec<f32>,
     /// Steps between checkpoints.
     pub checkpoint_every: usize,
+    /// The policy the weights started from (`--init`), as given; none: random weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
 /// `checkpoints/latest.json`.
@@ -127,6 +138,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     if args.batch_size == 0 || args.steps == 0 || args.checkpoint_every == 0 {
         bail!("--batch-size, --steps and --checkpoint-every must be positive");
     }
+    if !(args.lr.is_finite() && args.lr > 0.0) {
+        bail!("--lr: {} must be positive", args.lr);
+    }
     if !(args.control_hz.is_finite() && args.control_hz > 0.0) {
         bail!("--control-hz: {} must be positive", args.control_hz);
     }
@@ -148,7 +162,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             args.episodes.display()
         );
     }
-    let (low, high) = q99_bounds(&ds);
+    let device = Trainer::device(Backend::default().device());
+    let mut init = match &args.init {
+        Some(dir) => Some(load_init(dir, &args.shape, &ds, &device)?),
+        None => None,
+    };
+    let (low, high) = match &init {
+        Some(model) => model.config().action_bounds.clone().unwrap_or_default(),
+        None => q99_bounds(&ds),
+    };
     let config = TrainConfig {
         episodes: args.episodes.clone(),
         episode_frames: ds
@@ -176,11 +198,11 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         action_low: low,
         action_high: high,
         checkpoint_every: args.checkpoint_every,
+        init: args.init.clone(),
     };
     let config_path = args.out.join("train.json");
     let checkpoints = args.out.join("checkpoints");
     let latest_path = checkpoints.join("latest.json");
-    let device = Trainer::device(Backend::default().device());
     let (mut trainer, start) = if args.resume {
         let saved: TrainConfig = read_json(&config_path)?;
         if saved != config {
@@ -204,8 +226,13 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                 latest_path.display()
             );
         }
-        let bounds = Some((config.action_low.clone(), config.action_high.clone()));
-        let model = random_model(&ds, &config.shape, bounds, config.seed, &device)?;
+        let model = match init.take() {
+            Some(model) => model,
+            None => {
+                let bounds = Some((config.action_low.clone(), config.action_high.clone()));
+                random_model(&ds, &config.shape, bounds, config.seed, &device)?
+            }
+        };
         (Trainer::new(model, config.optim.clone()), 0)
     };
     let data = load_data(&ds, trainer.model(), config.control_hz)?;
@@ -294,6 +321,57 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         model_dir.display()
     );
     Ok(())
+}
+
+/// The trained policy in `dir` that `--init` names, checked against the shape flags and the
+/// episodes it is to learn from.
+fn load_init(
+    dir: &Path,
+    shape: &ModelShape,
+    ds: &Dataset,
+    device: &tvcache_model::Device,
+) -> Result<Vla> {
+    let model =
+        Vla::load(dir, device).with_context(|| format!("--init: loading {}", dir.display()))?;
+    let backbone = model.backbone.config();
+    let cfg = model.config();
+    let sizes = [
+        ("--layers", shape.layers, backbone.layers),
+        ("--hidden", shape.hidden, backbone.hidden),
+        ("--heads", shape.heads, backbone.heads),
+        ("--kv-heads", shape.kv_heads, backbone.kv_heads),
+        (
+            "--intermediate",
+            shape.intermediate_size(),
+            backbone.intermediate,
+        ),
+        ("--patch", shape.patch, cfg.grid.patch()),
+        ("--chunk", shape.chunk, cfg.chunk),
+    ];
+    for (flag, given, has) in sizes {
+        if given != has {
+            bail!(
+                "--init {}: {flag} is {given} but the model has {has}; give the model's shape",
+                dir.display()
+            );
+        }
+    }
+    if shape.gripper_dim != cfg.gripper_dim {
+        bail!(
+            "--init {}: --gripper-dim is {:?} but the model has {:?}; give the model's shape",
+            dir.display(),
+            shape.gripper_dim,
+            cfg.gripper_dim
+        );
+    }
+    if cfg.action_bounds.is_none() {
+        bail!(
+            "--init {}: vla.json has no action_low/action_high, so it is no trained policy",
+            dir.display()
+        );
+    }
+    crate::session::check_fits(&model, ds)?;
+    Ok(model)
 }
 
 /// Each action dimension's 1st and 99th percentile over every action of `ds`.

@@ -206,3 +206,73 @@ fn train_skips_failed_episodes_and_refuses_a_dataset_of_only_failures() {
     assert!(!out.exists(), "nothing written for a refused run");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn train_init_starts_from_a_trained_policy_and_keeps_its_bounds() {
+    let dir = scratch("train-init");
+    let base = dir.join("base");
+    let o = train(base.to_str().unwrap(), "6", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let base_model = base.join("model");
+    let init = base_model.to_str().unwrap();
+
+    // Fine-tuning on other episodes (push: other action ranges and words) with a learning rate
+    // too small to move a weight gives back the base policy: its weights and its bounds.
+    let tuned = dir.join("tuned");
+    let o = train_on(
+        "fixtures/episodes/push",
+        tuned.to_str().unwrap(),
+        "2",
+        &["--init", init, "--lr", "1e-12", "--weight-decay", "0"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let vla = |d: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("vla.json")).unwrap()).unwrap()
+    };
+    let (b, t) = (vla(&base_model), vla(&tuned.join("model")));
+    assert_eq!(t["action_low"], b["action_low"]);
+    assert_eq!(t["action_high"], b["action_high"]);
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("train.json")).unwrap()).unwrap();
+    assert_eq!(config["init"].as_str(), Some(init));
+    let report = |model: &std::path::Path, out: &str| {
+        let path = dir.join(out);
+        let o = tvcache(&[
+            "eval",
+            "--episodes",
+            "fixtures/episodes/reach",
+            "--model",
+            model.to_str().unwrap(),
+            "--out",
+            path.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        // Everything but the line naming the model.
+        std::fs::read_to_string(path)
+            .unwrap()
+            .lines()
+            .filter(|l| !l.starts_with("Model `"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert_eq!(
+        report(&tuned.join("model"), "tuned.md"),
+        report(&base_model, "base.md")
+    );
+
+    // A shape that is not the policy's is refused before anything is written.
+    let wrong = dir.join("wrong");
+    let o = train(
+        wrong.to_str().unwrap(),
+        "2",
+        &["--init", init, "--intermediate", "40"],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("--intermediate is 40 but the model has 43"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!wrong.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
