@@ -19,7 +19,8 @@
 //! Files in `--out`: `train.json` (the whole configuration, written first), `loss.csv` (one line
 //! per step, synced at every checkpoint), `checkpoints/step-NNNNNN/` (weights, `optimizer.bpk`)
 //! with `checkpoints/latest.json` naming the newest, and `model/` (the final policy, with
-//! copies of `train.json` and `loss.csv`).
+//! copies of `train.json` and `loss.csv`; after `--init`, `model/init/` holds those of the
+//! starting policy, and so on down its own `init/`).
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
@@ -315,6 +316,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         std::fs::copy(args.out.join(file), model_dir.join(file))
             .with_context(|| format!("copying {file} into {}", model_dir.display()))?;
     }
+    if let Some(init) = &config.init {
+        copy_lineage(init, &model_dir.join("init"))?;
+    }
     println!(
         "trained {ran} steps in {secs:.0} s ({rate:.2} steps/s); final smoothed loss {:.4}; model in {}",
         smoothed.unwrap_or(f32::NAN),
@@ -372,6 +376,23 @@ fn load_init(
     }
     crate::session::check_fits(&model, ds)?;
     Ok(model)
+}
+
+/// Copies the `train.json` and `loss.csv` of the policy `src` (those it has) into `dst`, and so
+/// on down its own `init/`: a fine-tuned model carries the record of every run it came from.
+fn copy_lineage(src: &Path, dst: &Path) -> Result<()> {
+    std::fs::create_dir_all(dst).with_context(|| format!("creating {}", dst.display()))?;
+    for file in ["train.json", "loss.csv"] {
+        let from = src.join(file);
+        if from.is_file() {
+            std::fs::copy(&from, dst.join(file))
+                .with_context(|| format!("copying {} into {}", from.display(), dst.display()))?;
+        }
+    }
+    if src.join("init").is_dir() {
+        copy_lineage(&src.join("init"), &dst.join("init"))?;
+    }
+    Ok(())
 }
 
 /// Each action dimension's 1st and 99th percentile over every action of `ds`.

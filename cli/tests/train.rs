@@ -235,6 +235,14 @@ fn train_init_starts_from_a_trained_policy_and_keeps_its_bounds() {
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tuned.join("train.json")).unwrap()).unwrap();
     assert_eq!(config["init"].as_str(), Some(init));
+    // The tuned model carries the base run's record.
+    for file in ["train.json", "loss.csv"] {
+        assert_eq!(
+            std::fs::read(tuned.join("model/init").join(file)).unwrap(),
+            std::fs::read(base_model.join(file)).unwrap(),
+            "{file}"
+        );
+    }
     let report = |model: &std::path::Path, out: &str| {
         let path = dir.join(out);
         let o = tvcache(&[
