@@ -171,10 +171,10 @@ impl Chart {
         let area = root
             .titled(&self.title, (FAMILY, CAPTION_SIZE))
             .map_err(backend)?;
-        let Some(width) = legend_width(root, legend)? else {
+        let (area_width, _) = area.dim_in_pixel();
+        let Some(width) = legend_width(root, legend, area_width / LEGEND_SHARE)? else {
             return Ok(area);
         };
-        let (area_width, _) = area.dim_in_pixel();
         let (plot, column) = area.split_horizontally(area_width.saturating_sub(width + MARGIN));
         draw_legend(&column, legend, width)?;
         Ok(plot)
@@ -196,6 +196,9 @@ const MARGIN: u32 = 16;
 const LEGEND_SWATCH: u32 = 26;
 /// The legend's inner margin, in pixels.
 const LEGEND_MARGIN: u32 = 6;
+/// The legend column takes at most `1 / LEGEND_SHARE` of the chart's width (our choice: the
+/// plot keeps two thirds however long a series name is); longer names are cut short with "…".
+const LEGEND_SHARE: u32 = 3;
 /// Height of one legend entry, in pixels.
 const LEGEND_ROW: u32 = LABEL_SIZE + 7;
 
@@ -219,10 +222,12 @@ fn label_style() -> TextStyle<'static> {
     TextStyle::from((FAMILY, LABEL_SIZE).into_font())
 }
 
-/// The legend box's width for these entries (none: no legend), from the label font's measure.
+/// The legend box's width for these entries (none: no legend), from the label font's measure,
+/// at most `max`.
 fn legend_width<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     legend: &[LegendEntry<'_>],
+    max: u32,
 ) -> Result<Option<u32>, VizError> {
     let style = label_style();
     let mut widest = None;
@@ -232,7 +237,37 @@ fn legend_width<DB: DrawingBackend>(
             .map_err(backend)?;
         widest = Some(widest.unwrap_or(0).max(w));
     }
-    Ok(widest.map(|w| w + LEGEND_SWATCH + 2 * LEGEND_MARGIN))
+    Ok(widest.map(|w| (w + LEGEND_SWATCH + 2 * LEGEND_MARGIN).min(max)))
+}
+
+/// `name` as drawn in a legend box `width` wide: whole when it fits, else its longest prefix
+/// that fits with "…" appended.
+fn fitted_name<DB: DrawingBackend>(
+    column: &DrawingArea<DB, Shift>,
+    name: &str,
+    width: u32,
+) -> Result<String, VizError> {
+    let room = width.saturating_sub(LEGEND_SWATCH + 2 * LEGEND_MARGIN);
+    let style = label_style();
+    let fits = |text: &str| -> Result<bool, VizError> {
+        let (w, _) = column.estimate_text_size(text, &style).map_err(backend)?;
+        Ok(w <= room)
+    };
+    if fits(name)? {
+        return Ok(name.to_owned());
+    }
+    let ends: Vec<usize> = name.char_indices().map(|(i, _)| i).collect();
+    // The longest prefix that fits: the fit is monotone in the prefix length.
+    let (mut lo, mut hi) = (0, ends.len());
+    while lo < hi {
+        let mid = (lo + hi).div_ceil(2);
+        if fits(&format!("{}…", &name[..ends[mid]]))? {
+            lo = mid;
+        } else {
+            hi = mid - 1;
+        }
+    }
+    Ok(format!("{}…", &name[..ends[lo]]))
 }
 
 /// The legend: a white box with a black border at the column's top left, level with the plot's
@@ -266,8 +301,9 @@ fn draw_legend<DB: DrawingBackend>(
             )),
         }
         .map_err(backend)?;
+        let name = fitted_name(column, entry.name, width)?;
         column
-            .draw(&Text::new(entry.name, (m + LEGEND_SWATCH as i32, y), &text))
+            .draw(&Text::new(name, (m + LEGEND_SWATCH as i32, y), &text))
             .map_err(backend)?;
     }
     Ok(())
@@ -551,6 +587,44 @@ mod tests {
             .filter(|&x| png.pixel(x, row) != Some(top))
             .collect();
         assert!(gaps.is_empty(), "top curve covered at x = {gaps:?}");
+    }
+
+    #[test]
+    fn a_long_series_name_is_cut_short_and_leaves_the_plot_its_width() {
+        let long = format!("{} end", "a very long series name ".repeat(20));
+        let chart = Chart::lines(
+            "Long legend",
+            "x",
+            "y",
+            &[series(&long, &[(0.0, 0.0), (1.0, 0.0)])],
+            &[],
+        )
+        .unwrap();
+        let svg = chart.svg().unwrap();
+        assert!(
+            svg.contains("a very long series name a very"),
+            "the name begins"
+        );
+        assert!(svg.contains('…'), "the name is marked as cut");
+        assert!(!svg.contains(" end"), "the name's end is cut off");
+        let png = render(&chart, &["Long legend"]);
+        let line = [PALETTE[0].0, PALETTE[0].1, PALETTE[0].2];
+        let row = (0..png.height())
+            .max_by_key(|&y| {
+                (0..png.width())
+                    .filter(|&x| png.pixel(x, y) == Some(line))
+                    .count()
+            })
+            .unwrap();
+        let span = (0..png.width())
+            .filter(|&x| png.pixel(x, row) == Some(line))
+            .count() as u32;
+        assert!(
+            // Two thirds of the width, less the axes and the curve's 5 % padding each side.
+            span > png.width() * 2 / 5,
+            "the curve spans {span} of {} px",
+            png.width()
+        );
     }
 
     #[test]
