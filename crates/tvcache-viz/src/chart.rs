@@ -256,9 +256,11 @@ fn fitted_name<DB: DrawingBackend>(
     if fits(name)? {
         return Ok(name.to_owned());
     }
+    // `ends[k]` is where the prefix of `k` characters ends; the whole name (k = len) does not
+    // fit, so the longest prefix that does has 0 to len − 1 characters (the fit is monotone in
+    // the prefix length).
     let ends: Vec<usize> = name.char_indices().map(|(i, _)| i).collect();
-    // The longest prefix that fits: the fit is monotone in the prefix length.
-    let (mut lo, mut hi) = (0, ends.len());
+    let (mut lo, mut hi) = (0, ends.len().saturating_sub(1));
     while lo < hi {
         let mid = (lo + hi).div_ceil(2);
         if fits(&format!("{}…", &name[..ends[mid]]))? {
@@ -267,7 +269,7 @@ fn fitted_name<DB: DrawingBackend>(
             hi = mid - 1;
         }
     }
-    Ok(format!("{}…", &name[..ends[lo]]))
+    Ok(format!("{}…", &name[..ends.get(lo).copied().unwrap_or(0)]))
 }
 
 /// The legend: a white box with a black border at the column's top left, level with the plot's
@@ -625,6 +627,38 @@ mod tests {
             "the curve spans {span} of {} px",
             png.width()
         );
+    }
+
+    #[test]
+    fn fitted_names_fit_at_every_width() {
+        ensure_font().unwrap();
+        let mut out = String::new();
+        let root =
+            SVGBackend::with_string(&mut out, (CHART_WIDTH, CHART_HEIGHT)).into_drawing_area();
+        let style = label_style();
+        for name in [
+            "a",
+            "aW",
+            "a@",
+            "a—",
+            "i—",
+            "a very long series name",
+            "é—ü",
+        ] {
+            for width in 0..200 {
+                let got = fitted_name(&root, name, width).unwrap();
+                if got != name {
+                    let kept = got.strip_suffix('…').unwrap();
+                    assert!(name.starts_with(kept), "{name:?} at {width}: {got:?}");
+                    let (w, _) = root.estimate_text_size(&got, &style).unwrap();
+                    let room = width.saturating_sub(LEGEND_SWATCH + 2 * LEGEND_MARGIN);
+                    assert!(
+                        kept.is_empty() || w <= room,
+                        "{name:?} at {width}: {got:?} is {w} px"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
