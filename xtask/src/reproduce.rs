@@ -8,7 +8,8 @@ use serde_json::Value;
 
 use crate::{cargo, cargo_stdout, check_generated, flops_tables};
 
-/// The checks `.ci/run` runs: formatting, clippy, the README's test command.
+/// The checks `.ci/run` runs: formatting, clippy, the README's test command, then the drift
+/// check of `docs/results/`.
 pub fn ci(root: &Path) -> Result<()> {
     cargo(root, &["fmt", "--all", "--", "--check"])?;
     cargo(
@@ -23,7 +24,8 @@ pub fn ci(root: &Path) -> Result<()> {
             "warnings",
         ],
     )?;
-    cargo(root, &["test", "--workspace", "--release"])
+    cargo(root, &["test", "--workspace", "--release"])?;
+    reproduce(root, true)
 }
 
 /// A scratch directory removed when dropped.
