@@ -1,12 +1,13 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::chart::{
-    DESC_SIZE, LABEL_SIZE, LegendEntry, PALETTE, Swatch, axis_range, backend, drawable,
-    integer_label, tick_formatter,
-};
+use crate::VizError;
+use crate::chart_axes::{axis_range, drawable, integer_label, tick_formatter};
+use crate::chart_frame::{Titles, builder, frame};
+use crate::chart_legend::{LegendEntry, Swatch};
+use crate::chart_style::{DESC_SIZE, LABEL_SIZE, PALETTE};
+use crate::error::backend;
 use crate::text::FAMILY;
-use crate::{Chart, VizError};
 
 /// Colour of ordinary bars: Okabe–Ito sky blue.
 const PLAIN: RGBColor = PALETTE[5];
@@ -53,7 +54,7 @@ impl Bars {
 
     pub(crate) fn draw<DB: DrawingBackend>(
         &self,
-        chart: &Chart,
+        titles: &Titles<'_>,
         root: &DrawingArea<DB, Shift>,
     ) -> Result<(), VizError> {
         let n = self.values.len();
@@ -72,8 +73,8 @@ impl Bars {
         } else {
             &[]
         };
-        let area = chart.frame(root, legend)?;
-        let mut ctx = Chart::builder(&area)
+        let area = frame(root, titles.title, legend)?;
+        let mut ctx = builder(&area)
             .build_cartesian_2d(-0.5..n as f64 - 0.5, y_lo..y_hi)
             .map_err(backend)?;
         ctx.configure_mesh()
@@ -81,8 +82,8 @@ impl Bars {
             .x_labels(n.min(16))
             .x_label_formatter(&integer_label)
             .y_label_formatter(&tick_formatter(y_lo, y_hi))
-            .x_desc(chart.x_label.as_str())
-            .y_desc(chart.y_label.as_str())
+            .x_desc(titles.x_label)
+            .y_desc(titles.y_label)
             .label_style((FAMILY, LABEL_SIZE))
             .axis_desc_style((FAMILY, DESC_SIZE))
             .draw()

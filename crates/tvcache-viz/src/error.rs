@@ -91,3 +91,8 @@ pub enum VizError {
         message: String,
     },
 }
+
+/// A plotters error as ours.
+pub(crate) fn backend<E: std::fmt::Display>(e: E) -> VizError {
+    VizError::Backend(e.to_string())
+}

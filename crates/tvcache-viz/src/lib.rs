@@ -24,6 +24,10 @@
 mod animation;
 mod bars;
 mod chart;
+mod chart_axes;
+mod chart_frame;
+mod chart_legend;
+mod chart_style;
 mod color;
 mod compose;
 mod error;
@@ -40,7 +44,8 @@ mod stacked_bars;
 mod text;
 
 pub use animation::gif;
-pub use chart::{CHART_HEIGHT, CHART_WIDTH, Chart, Series, VerticalMarker};
+pub use chart::Chart;
+pub use chart_style::{CHART_HEIGHT, CHART_WIDTH};
 pub use color::{HEATMAP_ALPHA_PERCENT, OVERLAY_ALPHA_PERCENT, blend, grey, viridis};
 pub use compose::{grid_of, hstack, vstack};
 pub use error::VizError;
@@ -51,6 +56,7 @@ pub use layout::{
     LEGEND_BASELINE, LEGEND_ENTRY_WIDTH, LEGEND_ROW_HEIGHT, MARGIN, MIN_GRID_PATCH, MIN_WIDTH,
     SWATCH, SWATCH_TOP, TEXT_COLOR, TITLE_BASELINE, TITLE_FONT_SIZE, TITLE_HEIGHT,
 };
+pub use lines::{Series, VerticalMarker};
 pub use overlay::overlay;
 pub use patch_class::PatchClass;
 pub use rgb_image::{MAX_PIXELS, RgbImage};

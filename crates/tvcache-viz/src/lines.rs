@@ -2,12 +2,31 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use crate::chart::{
-    DESC_SIZE, LABEL_SIZE, LegendEntry, PALETTE, Swatch, axis_range, backend, drawable,
-    tick_formatter,
-};
+use crate::VizError;
+use crate::chart_axes::{axis_range, drawable, tick_formatter};
+use crate::chart_frame::{Titles, builder, frame};
+use crate::chart_legend::{LegendEntry, Swatch};
+use crate::chart_style::{DESC_SIZE, LABEL_SIZE, PALETTE};
+use crate::error::backend;
 use crate::text::FAMILY;
-use crate::{Chart, Series, VerticalMarker, VizError};
+
+/// One named curve of a line chart; NaN coordinates are skipped (the line breaks there).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    /// Legend name, e.g. a method or "entropy".
+    pub name: String,
+    /// `(x, y)` points, joined in the given order.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// A labelled vertical line across a line chart, e.g. a chosen reuse layer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VerticalMarker {
+    /// Where the line stands on the x axis (NaN: not drawn).
+    pub x: f64,
+    /// Text written beside the top of the line.
+    pub label: String,
+}
 
 /// Grey of the vertical markers, lighter than the data so it reads as annotation.
 const MARKER: RGBColor = RGBColor(0x80, 0x80, 0x80);
@@ -41,7 +60,7 @@ impl Lines {
 
     pub(crate) fn draw<DB: DrawingBackend>(
         &self,
-        chart: &Chart,
+        titles: &Titles<'_>,
         root: &DrawingArea<DB, Shift>,
     ) -> Result<(), VizError> {
         let points = || self.series.iter().flat_map(|s| s.points.iter());
@@ -60,15 +79,15 @@ impl Lines {
                 swatch: Swatch::Line(PALETTE[i % PALETTE.len()]),
             })
             .collect();
-        let area = chart.frame(root, &legend)?;
-        let mut ctx = Chart::builder(&area)
+        let area = frame(root, titles.title, &legend)?;
+        let mut ctx = builder(&area)
             .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)
             .map_err(backend)?;
         ctx.configure_mesh()
             .x_label_formatter(&tick_formatter(x_lo, x_hi))
             .y_label_formatter(&tick_formatter(y_lo, y_hi))
-            .x_desc(chart.x_label.as_str())
-            .y_desc(chart.y_label.as_str())
+            .x_desc(titles.x_label)
+            .y_desc(titles.y_label)
             .label_style((FAMILY, LABEL_SIZE))
             .axis_desc_style((FAMILY, DESC_SIZE))
             .draw()

@@ -1,12 +1,13 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::chart::{
-    DESC_SIZE, LABEL_SIZE, LegendEntry, PALETTE, Swatch, axis_range, backend, drawable,
-    tick_formatter,
-};
+use crate::VizError;
+use crate::chart_axes::{axis_range, drawable, tick_formatter};
+use crate::chart_frame::{Titles, builder, frame};
+use crate::chart_legend::{LegendEntry, Swatch};
+use crate::chart_style::{DESC_SIZE, LABEL_SIZE, PALETTE};
+use crate::error::backend;
 use crate::text::FAMILY;
-use crate::{Chart, VizError};
 
 /// Half the width of a bar, in x units (one unit per category).
 const HALF_WIDTH: f64 = 0.3;
@@ -75,7 +76,7 @@ impl Stacked {
 
     pub(crate) fn draw<DB: DrawingBackend>(
         &self,
-        chart: &Chart,
+        titles: &Titles<'_>,
         root: &DrawingArea<DB, Shift>,
     ) -> Result<(), VizError> {
         let n = self.categories.len();
@@ -91,8 +92,8 @@ impl Stacked {
                 swatch: Swatch::Block(PALETTE[c % PALETTE.len()]),
             })
             .collect();
-        let area = chart.frame(root, &legend)?;
-        let mut ctx = Chart::builder(&area)
+        let area = frame(root, titles.title, &legend)?;
+        let mut ctx = builder(&area)
             .build_cartesian_2d(-0.5..n as f64 - 0.5, y_lo..y_hi)
             .map_err(backend)?;
         let category = |x: &f64| {
@@ -108,7 +109,7 @@ impl Stacked {
             .x_labels(n)
             .x_label_formatter(&category)
             .y_label_formatter(&tick_formatter(y_lo, y_hi))
-            .y_desc(chart.y_label.as_str())
+            .y_desc(titles.y_label)
             .label_style((FAMILY, LABEL_SIZE))
             .axis_desc_style((FAMILY, DESC_SIZE))
             .draw()
