@@ -10,6 +10,7 @@ mod markdown;
 
 use std::path::{Path, PathBuf};
 
+use crate::util::files::write_file;
 use anyhow::Result;
 
 /// The first line of every generated table, inside the format's comment syntax.
@@ -42,7 +43,7 @@ pub fn write_formats(dir: &Path, table: &Table) -> Result<Vec<PathBuf>> {
         ("tex", latex::render(table)),
     ] {
         let path = dir.join(format!("{}.{ext}", table.name));
-        tvcache_model::atomic_write(&path, text.as_bytes())?;
+        write_file(&path, text.as_bytes())?;
         written.push(path);
     }
     Ok(written)

@@ -1,28 +1,16 @@
 //! `tvcache`: training-free visual-token caching for VLA inference, from the command line.
 
-mod backbone;
-mod capture;
-mod evaluate;
+mod commands;
 mod export;
-mod flops;
-mod init_model;
-mod merge;
-mod plots;
-mod progress;
-mod proxy;
 mod replay;
-mod results;
-mod run;
-mod session;
-mod summary;
-mod sweep;
-mod tables;
-mod train;
-mod viz;
+mod report;
+mod util;
 
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+use crate::commands::{backbone, eval, flops, init_model, merge, run, sweep, train, viz};
 
 /// Training-free visual-token caching for Vision-Language-Action inference.
 #[derive(Debug, Parser)]
@@ -49,7 +37,7 @@ enum Command {
     InitModel(init_model::InitModelArgs),
     /// What a policy has learned: action error against the expert and a constant, instruction
     /// sensitivity, text→vision attention entropy per layer and head.
-    Eval(evaluate::EvalArgs),
+    Eval(eval::EvalArgs),
     /// Train a policy by behaviour cloning on recorded episodes (resumable).
     Train(train::TrainArgs),
     /// Pictures of one episode: which patches a method reused, recomputed or dropped and why.
@@ -73,7 +61,7 @@ fn main() -> ExitCode {
         Command::Merge(args) => merge::run(&args),
         Command::InitModel(args) => init_model::run(&args),
         Command::Train(args) => train::run(&args),
-        Command::Eval(args) => evaluate::run(&args),
+        Command::Eval(args) => eval::run(&args),
         Command::Viz(args) => viz::run(&args),
     };
     match result {

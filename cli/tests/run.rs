@@ -41,12 +41,15 @@ fn deterministic(r: &Value) -> String {
                 .to_string_lossy()
         );
         for st in ep["steps"].as_array().unwrap() {
+            let sets = &st["sets"];
             out += &format!(
-                "  t={} flops={} eff_ret={:.4} sets={} layers={} match={}/{}/{}\n",
+                "  t={} flops={} eff_ret={:.4} sets=[{},{},{}] layers={} match={}/{}/{}\n",
                 st["t"],
                 st["flops"],
                 st["effective_retention"].as_f64().unwrap(),
-                st["sets"],
+                sets["p_static"],
+                sets["p_task"],
+                sets["p_reuse"],
                 st["reuse_layers"],
                 st["match_expert"],
                 st["match_full"],
@@ -87,6 +90,16 @@ fn vla_cache_runs_and_reports_routing() {
     let r = report("vla-cache", "0.25", "vla");
     let timing = &r["summary"]["timing"];
     assert_eq!(timing["routing_ms"].as_array().unwrap().len(), 6);
+    // Every query's routing cost by name; the components add up to the total.
+    for st in r["episodes"][0]["steps"].as_array().unwrap() {
+        let ms = |k: &str| st["routing_ms"][k].as_f64().unwrap();
+        let parts = ms("patch_similarity")
+            + ms("head_filtering")
+            + ms("token_selection")
+            + ms("layer_selection")
+            + ms("bookkeeping");
+        assert!((parts - ms("total")).abs() < 1e-6, "{}", st["routing_ms"]);
+    }
     assert!(timing["control_hz"].as_f64().unwrap() > 0.0);
     insta::assert_snapshot!("vla_cache_025_reach", deterministic(&r));
 }

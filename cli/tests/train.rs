@@ -154,7 +154,14 @@ fn train_rejects_bad_flags_without_writing() {
     assert!(!out.exists());
     let o = train(out.to_str().unwrap(), "4", &["--control-hz", "7"]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("fps"), "{}", stderr(&o));
+    // One line naming the file, the field, its value and the flag it clashes with.
+    let err = stderr(&o);
+    assert!(
+        err.contains("episode.json: field `fps`: 20 is not a multiple of the control rate 7 Hz (--control-hz)"),
+        "{err}"
+    );
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(!out.exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -248,12 +248,10 @@ fn step_files_agree_with_tvcache_run() {
             let step: Value =
                 serde_json::from_str(&std::fs::read_to_string(dir.join(&name)).unwrap()).unwrap();
             let ran = steps.iter().find(|s| s["t"] == t).unwrap();
-            for field in [
-                "sets",
-                "reuse_layers",
-                "reused_per_layer",
-                "dropped_per_layer",
-            ] {
+            let sets = &ran["sets"];
+            let sizes = [&sets["p_static"], &sets["p_task"], &sets["p_reuse"]];
+            assert_eq!(step["sets"], serde_json::json!(sizes), "{name}: sets");
+            for field in ["reuse_layers", "reused_per_layer", "dropped_per_layer"] {
                 assert_eq!(step[field], ran[field], "{name}: {field}");
             }
             // Every reused patch is counted at the deepest layer, where reuse is widest.

@@ -216,6 +216,31 @@ pub(crate) fn containing_dir_name(dir: &Path) -> String {
         .unwrap_or_else(|| dir.display().to_string())
 }
 
+/// The runtime form's constructor lives with the runtime type, so the file mirror
+/// (`episode_file.rs`) does not know [`Episode`].
+impl EpisodeFile {
+    /// Validates the file and turns it into the runtime [`Episode`] of directory `dir`, without
+    /// touching the file system. `default_task` is the task when the file has no `task` field
+    /// (the parent directory's name, which only the caller knows).
+    pub fn into_episode(self, dir: &Path, default_task: &str) -> Result<Episode, EpisodeError> {
+        self.check(&dir.join(EPISODE_JSON))?;
+        let [height, width] = self.image_size;
+        Ok(Episode {
+            dir: dir.to_path_buf(),
+            instruction: self.instruction,
+            task: self.task.unwrap_or_else(|| default_task.to_owned()),
+            fps: self.fps,
+            image_size: (height, width),
+            cameras: self.cameras.unwrap_or_default(),
+            actions: self.actions,
+            proprio: self.proprio,
+            success: self.success,
+            seed: self.seed,
+            source: self.source,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,5 +1,5 @@
-//! `episode.json` as it lies on disk, and the one function that validates it into an
-//! [`Episode`].
+//! `episode.json` as it lies on disk and its field rules; [`EpisodeFile::into_episode`], beside
+//! [`Episode`](crate::Episode) in `episode.rs`, is the one function that validates it into one.
 
 use std::collections::HashSet;
 use std::fs;
@@ -8,7 +8,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use crate::raw_file::{RawFile, numbers};
-use crate::{Episode, EpisodeError, MAX_IMAGE_SIDE};
+use crate::{EpisodeError, MAX_IMAGE_SIDE};
 
 /// The file every episode directory holds.
 pub const EPISODE_JSON: &str = "episode.json";
@@ -179,27 +179,6 @@ impl EpisodeFile {
             return Err(invalid("task", format!("{task:?}"), "is empty"));
         }
         Ok(())
-    }
-
-    /// Validates the file and turns it into the runtime [`Episode`] of directory `dir`, without
-    /// touching the file system. `default_task` is the task when the file has no `task` field
-    /// (the parent directory's name, which only the caller knows).
-    pub fn into_episode(self, dir: &Path, default_task: &str) -> Result<Episode, EpisodeError> {
-        self.check(&dir.join(EPISODE_JSON))?;
-        let [height, width] = self.image_size;
-        Ok(Episode {
-            dir: dir.to_path_buf(),
-            instruction: self.instruction,
-            task: self.task.unwrap_or_else(|| default_task.to_owned()),
-            fps: self.fps,
-            image_size: (height, width),
-            cameras: self.cameras.unwrap_or_default(),
-            actions: self.actions,
-            proprio: self.proprio,
-            success: self.success,
-            seed: self.seed,
-            source: self.source,
-        })
     }
 }
 

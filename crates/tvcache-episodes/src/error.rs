@@ -3,7 +3,7 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
-use crate::frame::MAX_IMAGE_SIDE;
+use crate::limits::MAX_IMAGE_SIDE;
 
 /// Why an episode or a dataset could not be read, validated or written.
 ///

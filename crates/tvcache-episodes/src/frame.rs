@@ -8,11 +8,7 @@ use std::path::Path;
 use png::{BitDepth, ColorType};
 
 use crate::EpisodeError;
-
-/// The largest width or height a frame may declare. The format fixes it (episode format v1,
-/// "Frames"): it is checked from the PNG header before decoding, so a corrupt or hostile header
-/// can make the reader allocate at most 4096·4096·4 bytes = 64 MiB for one frame.
-pub const MAX_IMAGE_SIDE: usize = 4096;
+use crate::limits::MAX_IMAGE_SIDE;
 
 /// The file name of frame `t` of a camera: `frame_{t:03}.png` for the single unnamed camera,
 /// `frame_{t:03}_{camera}.png` for a named one (episode format v1, "Frames").

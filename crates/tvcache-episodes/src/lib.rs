@@ -24,6 +24,7 @@ mod episode;
 mod episode_file;
 mod error;
 mod frame;
+mod limits;
 mod raw_file;
 mod writer;
 
@@ -31,5 +32,6 @@ pub use dataset::Dataset;
 pub use episode::Episode;
 pub use episode_file::{EPISODE_JSON, EpisodeFile};
 pub use error::EpisodeError;
-pub use frame::{MAX_IMAGE_SIDE, frame_file_name};
+pub use frame::frame_file_name;
+pub use limits::MAX_IMAGE_SIDE;
 pub use writer::write_episode;

@@ -2,7 +2,7 @@
 
 use std::fs::{self, File};
 use std::io::{self, BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::Serialize;
 use serde_json::to_string;
@@ -146,41 +146,15 @@ fn list<T: Serialize>(items: &[T]) -> Result<String, serde_json::Error> {
     Ok(format!("[{}]", items.join(", ")))
 }
 
-/// Writes `path` through `write` into a temporary file next to it, then renames it into place;
-/// on failure the temporary file is removed and `path` is untouched.
+/// Writes `path` through `write`, whole or not at all ([`tvcache_fs::write_with`]).
 fn write_atomically(
     path: &Path,
     write: impl FnOnce(&mut BufWriter<File>) -> Result<(), EpisodeError>,
 ) -> Result<(), EpisodeError> {
-    let tmp = temporary_name(path);
-    let result = File::create(&tmp)
-        .map_err(io_error(&tmp))
-        .and_then(|file| {
-            let mut out = BufWriter::new(file);
-            write(&mut out)?;
-            out.into_inner()
-                .map_err(|e| EpisodeError::Io {
-                    path: tmp.clone(),
-                    source: e.into_error(),
-                })
-                .map(drop)
-        })
-        .and_then(|()| fs::rename(&tmp, path).map_err(io_error(path)));
-    if result.is_err() {
-        // Best effort: the original error is the one worth reporting.
-        let _ = fs::remove_file(&tmp);
-    }
-    result
-}
-
-/// `.frame_000.png.<pid>.tmp` beside `frame_000.png`: hidden, in the same directory (so the
-/// rename stays on one file system), and distinct between concurrent writing processes.
-fn temporary_name(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+    tvcache_fs::write_with(path, write, |p, source| EpisodeError::Io {
+        path: p.to_path_buf(),
+        source,
+    })
 }
 
 fn remove_if_present(path: &Path) -> Result<(), EpisodeError> {

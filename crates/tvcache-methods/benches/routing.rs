@@ -14,11 +14,10 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use ndarray::{Array2, Array3, ArrayView2};
+use ndarray::{Array2, Array3};
 use tvcache_methods::{Method, PreviousStep, Router, RouterConfig, RoutingTimings};
-use tvcache_similarity::Frame;
 use tvcache_types::stats::median;
-use tvcache_types::{Retention, TextVisionAttention, VisualGrid};
+use tvcache_types::{Capture, Frame, LayerAttention, Retention, VisualGrid};
 
 /// OpenVLA-OFT's Llama-2 7B: 32 layers of 32 heads.
 const LAYERS: usize = 32;
@@ -125,13 +124,12 @@ fn attention_row(out: &mut [f32], focus: &[usize], peak: f32, noise: f32, rng: &
     }
 }
 
-/// What the previous step left, owned.
+/// What the previous step left, owned: the frames and, as a forward captures it, the per-head
+/// block of the relevance layer and every layer's head mean and full entropy.
 struct StepData {
     prev: Vec<Vec<u8>>,
     cur: Vec<Vec<u8>>,
-    per_head: Array3<f32>,
-    head_mean: Vec<Array2<f32>>,
-    full_entropy: Vec<f32>,
+    capture: Capture,
 }
 
 fn step_data(grid: &VisualGrid, rng: &mut Rng) -> StepData {
@@ -152,7 +150,7 @@ fn step_data(grid: &VisualGrid, rng: &mut Rng) -> StepData {
             attention_row(slice, focus, peak, noise, rng);
         }
     }
-    let head_mean = (0..LAYERS)
+    let head_mean: Vec<Array2<f32>> = (0..LAYERS)
         .map(|l| {
             // Layers of varying focus: some concentrate on the object, some spread out.
             let peak = 4.0 * (1.0 + ((l * 7) % 11) as f32 / 11.0) * rng.unit();
@@ -164,14 +162,24 @@ fn step_data(grid: &VisualGrid, rng: &mut Rng) -> StepData {
             block
         })
         .collect();
-    let full_entropy = (0..LAYERS).map(|_| 2.0 + 2.0 * rng.unit()).collect();
-    StepData {
-        prev,
-        cur,
-        per_head,
-        head_mean,
-        full_entropy,
+    let full_entropy: Vec<f32> = (0..LAYERS).map(|_| 2.0 + 2.0 * rng.unit()).collect();
+    let relevance = RouterConfig::default()
+        .relevance_layer
+        .resolve(LAYERS)
+        .expect("the default relevance layer fits");
+    let mut capture = Capture::new(LAYERS);
+    for (l, (mean, entropy)) in head_mean.into_iter().zip(full_entropy).enumerate() {
+        capture.set(
+            l,
+            LayerAttention {
+                per_head: (l == relevance).then(|| per_head.clone()),
+                head_mean: Some(mean),
+                action_mean: None,
+                full_entropy: Some(entropy),
+            },
+        );
     }
+    StepData { prev, cur, capture }
 }
 
 /// Milliseconds of a duration.
@@ -203,12 +211,9 @@ fn measure(router: &Router, pool: &[StepData]) -> Measured {
             .iter()
             .map(|p| Frame::new(h, w, p).expect("sized frame"))
             .collect();
-        let views: Vec<ArrayView2<'_, f32>> = data.head_mean.iter().map(|b| b.view()).collect();
         let previous = PreviousStep {
             frames: &prev,
-            per_head: Some(TextVisionAttention::new(data.per_head.view()).expect("valid")),
-            head_mean: Some(&views),
-            full_entropy: Some(&data.full_entropy),
+            capture: &data.capture,
         };
         let routed = router
             .route(Some(black_box(&previous)), black_box(&cur))

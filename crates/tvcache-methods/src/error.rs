@@ -169,6 +169,22 @@ pub enum MethodsError {
         /// The offending value.
         value: f32,
     },
+    /// A pruning decision whose attention was asked for but not captured at its layer.
+    #[error("layer {layer}: {what} attention requested but not captured")]
+    NotCaptured {
+        /// The layer the decision reads.
+        layer: usize,
+        /// The missing slice (`action_mean`, `head_mean`).
+        what: &'static str,
+    },
+    /// DivPrune's visual embeddings are not one row per visual token.
+    #[error("visual embeddings: {rows} rows, expected one per visual token ({visual})")]
+    EmbeddingRows {
+        /// Rows handed over.
+        rows: usize,
+        /// Visual tokens of the plan.
+        visual: usize,
+    },
     /// Patch similarity or `P_static` was rejected.
     #[error(transparent)]
     Similarity(#[from] SimilarityError),

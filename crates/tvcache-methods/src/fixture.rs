@@ -1,9 +1,8 @@
 //! Test inputs: the hand-built scenario of the router tests and random cases for properties.
 
-use ndarray::{Array2, Array3, ArrayView2};
+use ndarray::{Array2, Array3};
 use proptest::prelude::*;
-use tvcache_similarity::Frame;
-use tvcache_types::{Retention, TextVisionAttention, VisualGrid};
+use tvcache_types::{Capture, Frame, LayerAttention, Retention, VisualGrid};
 
 use crate::{Method, MethodsError, PreviousStep, Routed, Router, RouterConfig};
 
@@ -81,33 +80,58 @@ impl Scenario {
         [Frame::new(2, 4, &self.cur).expect("2·4·3 bytes")]
     }
 
-    pub fn head_mean_views(&self) -> Vec<ArrayView2<'_, f32>> {
-        self.head_mean.iter().map(|b| b.view()).collect()
+    /// What the previous step captured: the per-head block at `relevance_layer`, and every
+    /// layer's head mean and full entropy where asked.
+    pub fn capture(&self, relevance_layer: usize, head_mean: bool, full_entropy: bool) -> Capture {
+        capture_of(
+            relevance_layer,
+            &self.per_head,
+            head_mean.then_some(self.head_mean.as_slice()),
+            full_entropy.then_some(self.full_entropy.as_slice()),
+        )
     }
 
-    pub fn per_head(&self) -> TextVisionAttention<'_> {
-        TextVisionAttention::new(self.per_head.view()).expect("finite, non-negative")
-    }
-
-    /// Everything the previous step left.
-    pub fn previous<'a>(
-        &'a self,
-        frames: &'a [Frame<'a>],
-        head_mean: &'a [ArrayView2<'a, f32>],
-    ) -> PreviousStep<'a> {
-        PreviousStep {
-            frames,
-            per_head: Some(self.per_head()),
-            head_mean: Some(head_mean),
-            full_entropy: Some(&self.full_entropy),
-        }
+    /// Everything the previous step left, for `router`.
+    pub fn full_capture(&self, router: &Router) -> Capture {
+        self.capture(router.relevance_layer(), true, true)
     }
 
     pub fn route(&self, router: &Router) -> Result<Routed, MethodsError> {
         let (prev, cur) = (self.prev_frames(), self.cur_frames());
-        let views = self.head_mean_views();
-        router.route(Some(&self.previous(&prev, &views)), &cur)
+        let capture = self.full_capture(router);
+        let previous = PreviousStep {
+            frames: &prev,
+            capture: &capture,
+        };
+        router.route(Some(&previous), &cur)
     }
+}
+
+/// A capture as deep as the longer of `head_mean` and `full_entropy` (and past
+/// `relevance_layer`), with `per_head` at `relevance_layer`.
+pub(crate) fn capture_of(
+    relevance_layer: usize,
+    per_head: &Array3<f32>,
+    head_mean: Option<&[Array2<f32>]>,
+    full_entropy: Option<&[f32]>,
+) -> Capture {
+    let depth = head_mean
+        .map_or(0, <[_]>::len)
+        .max(full_entropy.map_or(0, <[_]>::len))
+        .max(relevance_layer + 1);
+    let mut capture = Capture::new(depth);
+    for layer in 0..depth {
+        capture.set(
+            layer,
+            LayerAttention {
+                per_head: (layer == relevance_layer).then(|| per_head.clone()),
+                head_mean: head_mean.and_then(|m| m.get(layer).cloned()),
+                action_mean: None,
+                full_entropy: full_entropy.and_then(|e| e.get(layer).copied()),
+            },
+        );
+    }
+    capture
 }
 
 /// A random routing input: any small grid, 7 to 11 layers, every attention captured.
@@ -140,12 +164,15 @@ impl Case {
                 .collect()
         }
         let (prev, cur) = (frames(&self.prev, h, w), frames(&self.cur, h, w));
-        let views: Vec<ArrayView2<'_, f32>> = self.head_mean.iter().map(|b| b.view()).collect();
+        let capture = capture_of(
+            router.relevance_layer(),
+            &self.per_head,
+            Some(&self.head_mean),
+            Some(&self.full_entropy),
+        );
         let previous = PreviousStep {
             frames: &prev,
-            per_head: Some(TextVisionAttention::new(self.per_head.view())?),
-            head_mean: Some(&views),
-            full_entropy: Some(&self.full_entropy),
+            capture: &capture,
         };
         router.route(Some(&previous), &cur)
     }

@@ -15,15 +15,18 @@
 //!
 //! `vanilla` routes nothing; `vla-cache+head` and `vla-cache+layer` swap one of VLA-Cache's sides
 //! for TVCache's. A [`Router`] is built once per episode from a [`RouterConfig`] (every default,
-//! with its source); each step it reads the [`PreviousStep`] (frames and the attention that
-//! [`Router::needs`] asked the model to capture) and returns a [`Routed`]: the plan, the
-//! [`RoutingTimings`] of the paper's runtime table (§V, "Runtime overhead") and the
-//! [`RoutingStats`]. A step without a previous step, or whose attention was not captured,
-//! computes everything.
+//! with its source); each step it reads the [`PreviousStep`] (frames and the
+//! [`Capture`](tvcache_types::Capture) that [`Router::request`] asked the model to fill) and
+//! returns a [`Routed`]: the plan, the [`RoutingTimings`] of the paper's runtime table (§V,
+//! "Runtime overhead") and the [`RoutingStats`]. A step without a previous step, or whose
+//! attention was not captured, computes everything.
 //!
-//! It also holds the decision functions of the pruning baselines of the paper's Table I
-//! ([`FastV`], [`SparseVlm`], [`divprune`]): pure functions over the captured attention or the
-//! visual embeddings that return the tokens to drop, written into a plan by [`apply_drops`].
+//! The pruning baselines of the paper's Table I ([`FastV`], [`SparseVlm`], [`divprune`]) are
+//! routers too, built by the same [`Router::new`]: they route nothing before the step and decide
+//! inside it, DivPrune on the visual embeddings before the first layer
+//! ([`Router::before_backbone`]), FastV and SparseVLM on the attention captured after the layers
+//! they rank with ([`Router::after_layer`]); their decisions are pure functions that return the
+//! tokens to drop, written into the plan by [`apply_drops`].
 //!
 //! The crate decides plans and never executes them: it knows nothing about burn, tensors or the
 //! cache store.
@@ -36,8 +39,8 @@ mod fastv;
 #[cfg(test)]
 mod fixture;
 mod method;
-mod needs;
 mod previous_step;
+mod pruner;
 mod pruning;
 mod relevance_layer;
 mod routed;
@@ -50,7 +53,6 @@ pub use divprune::{DIVPRUNE_EPS, divprune, divprune_order};
 pub use error::MethodsError;
 pub use fastv::{FASTV_LAYER, FastV, fastv_scores};
 pub use method::{Method, Pruning, Relevance, ReuseOrder, Schedule};
-pub use needs::Needs;
 pub use previous_step::PreviousStep;
 pub use pruning::apply_drops;
 pub use relevance_layer::{RelevanceLayer, VLA_CACHE_RELEVANCE_DEPTH, VLA_CACHE_RELEVANCE_LAYER};

@@ -1,25 +1,20 @@
 use ndarray::ArrayView2;
-use tvcache_similarity::Frame;
-use tvcache_types::TextVisionAttention;
+use tvcache_types::{Capture, Frame, TextVisionAttention};
 
 use crate::{MethodsError, Schedule};
 
 /// What the previous control step left for routing this one: its camera frames and the
-/// attention its forward captured (as [`Router::needs`](crate::Router::needs) asked).
+/// attention its forward captured (as [`Router::request`](crate::Router::request) asked).
 ///
-/// An attention field the method needs but that is `None` (nothing was captured, e.g. the
-/// previous step ran without capture) makes the step compute everything; a field that is
+/// An attention slice the method needs but that is missing (nothing was captured, e.g. the
+/// previous step ran without capture) makes the step compute everything; a slice that is
 /// present but of the wrong shape is an error.
 #[derive(Debug, Clone, Copy)]
 pub struct PreviousStep<'a> {
     /// One frame per camera of the grid, in camera order.
     pub frames: &'a [Frame<'a>],
-    /// The per-head text→vision block `C_l` at the relevance layer.
-    pub per_head: Option<TextVisionAttention<'a>>,
-    /// The head-mean text→vision block `[L_t, L_v]` of every layer, shallowest first.
-    pub head_mean: Option<&'a [ArrayView2<'a, f32>]>,
-    /// The entropy of the head-mean full attention of every layer, shallowest first.
-    pub full_entropy: Option<&'a [f32]>,
+    /// What the previous step's forward captured, layer by layer.
+    pub capture: &'a Capture,
 }
 
 /// The attention a routed step reads, present and of the router's shape.
@@ -35,45 +30,50 @@ pub(crate) struct Attention<'a> {
 #[derive(Debug)]
 pub(crate) enum LayerInput<'a> {
     /// Head-mean text→vision blocks (TVCache's schedule).
-    HeadMean(&'a [ArrayView2<'a, f32>]),
+    HeadMean(Vec<ArrayView2<'a, f32>>),
     /// Full-attention entropies (VLA-Cache's schedule).
-    FullEntropy(&'a [f32]),
+    FullEntropy(Vec<f32>),
 }
+
+/// A capture of no layer, for a previous step that left only its frames.
+static NOTHING: Capture = Capture::empty();
 
 impl<'a> PreviousStep<'a> {
     /// The previous frames without any attention.
     pub fn frames_only(frames: &'a [Frame<'a>]) -> Self {
         PreviousStep {
             frames,
-            per_head: None,
-            head_mean: None,
-            full_entropy: None,
+            capture: &NOTHING,
         }
     }
 
-    /// The attention that the relevance and `schedule` read, or `None` if some of it was not
-    /// captured; what is present must have `visual` visual columns and one entry per layer of
-    /// `layers`. Values are checked by the algorithm crates that read them.
+    /// The attention that the relevance (the per-head block of `relevance_layer`) and `schedule`
+    /// read, or `None` if some of it was not captured; what is present must have `visual` visual
+    /// columns and one entry per layer of `layers`. Values are checked by the algorithm crates
+    /// that read them.
     pub(crate) fn attention(
         &self,
         schedule: Schedule,
+        relevance_layer: usize,
         visual: usize,
         layers: usize,
     ) -> Result<Option<Attention<'a>>, MethodsError> {
+        let capture = self.capture;
         let input = match schedule {
-            Schedule::TvCache => self.head_mean.map(LayerInput::HeadMean),
-            Schedule::VlaCache => self.full_entropy.map(LayerInput::FullEntropy),
+            Schedule::TvCache => capture.head_means().map(LayerInput::HeadMean),
+            Schedule::VlaCache => capture.full_entropies().map(LayerInput::FullEntropy),
         };
-        let (Some(per_head), Some(input)) = (self.per_head, input) else {
+        let (Some(per_head), Some(input)) = (capture.per_head(relevance_layer), input) else {
             return Ok(None);
         };
+        let per_head = TextVisionAttention::new(per_head.view())?;
         if per_head.vision() != visual {
             return Err(MethodsError::AttentionVision {
                 vision: per_head.vision(),
                 expected: visual,
             });
         }
-        match input {
+        match &input {
             LayerInput::HeadMean(blocks) if blocks.len() != layers => {
                 return Err(MethodsError::HeadMeanCount {
                     blocks: blocks.len(),
@@ -110,44 +110,55 @@ impl<'a> PreviousStep<'a> {
 mod tests {
     use super::*;
     use ndarray::{Array2, Array3};
+    use tvcache_types::LayerAttention;
 
-    /// Captured inputs for 3 layers: a per-head block of `vision` columns, head means of the given
-    /// widths (`None`: not captured) and `entropies` full entropies (`None`: not captured).
+    /// A capture of `depth` layers: the per-head block of `vision` columns at layer 0 (`None`: not
+    /// captured), at every layer a head mean of the given width (`None`: not captured) and, where
+    /// `entropy`, a full entropy.
     struct Inputs {
         vision: Option<usize>,
-        head_mean: Option<Vec<usize>>,
-        entropies: Option<usize>,
+        head_mean: Vec<Option<usize>>,
+        entropy: Vec<bool>,
     }
 
-    /// Checks what `attention` makes of `inputs` for a router of 4 visual tokens and 3 layers:
-    /// `Ok(true)` present and valid, `Ok(false)` not captured.
+    /// Checks what `attention` makes of `inputs` for a router of 4 visual tokens and 3 layers with
+    /// relevance layer 0: `Ok(true)` present and valid, `Ok(false)` not captured.
     fn check(inputs: Inputs, schedule: Schedule, expected: Result<bool, MethodsError>) {
-        let per_head = inputs.vision.map(|v| Array3::<f32>::zeros((2, 1, v)));
-        let blocks: Option<Vec<Array2<f32>>> = inputs
-            .head_mean
-            .as_ref()
-            .map(|w| w.iter().map(|&c| Array2::zeros((1, c))).collect());
-        let views: Option<Vec<ArrayView2<'_, f32>>> = blocks
-            .as_ref()
-            .map(|b| b.iter().map(|a| a.view()).collect());
-        let entropies = inputs.entropies.map(|n| vec![1.0f32; n]);
+        let depth = inputs.head_mean.len().max(inputs.entropy.len());
+        let mut capture = Capture::new(depth);
+        for layer in 0..depth {
+            let width = inputs.head_mean.get(layer).copied().flatten();
+            capture.set(
+                layer,
+                LayerAttention {
+                    per_head: inputs
+                        .vision
+                        .filter(|_| layer == 0)
+                        .map(|v| Array3::<f32>::zeros((2, 1, v))),
+                    head_mean: width.map(|c| Array2::zeros((1, c))),
+                    full_entropy: inputs
+                        .entropy
+                        .get(layer)
+                        .copied()
+                        .unwrap_or(false)
+                        .then_some(1.0),
+                    action_mean: None,
+                },
+            );
+        }
         let previous = PreviousStep {
             frames: &[],
-            per_head: per_head
-                .as_ref()
-                .map(|a| TextVisionAttention::new(a.view()).expect("zeros are valid")),
-            head_mean: views.as_deref(),
-            full_entropy: entropies.as_deref(),
+            capture: &capture,
         };
-        let got = previous.attention(schedule, 4, 3).map(|a| a.is_some());
+        let got = previous.attention(schedule, 0, 4, 3).map(|a| a.is_some());
         assert_eq!(got, expected, "{schedule:?}");
     }
 
     fn all(vision: usize, head_mean: &[usize], entropies: usize) -> Inputs {
         Inputs {
             vision: Some(vision),
-            head_mean: Some(head_mean.to_vec()),
-            entropies: Some(entropies),
+            head_mean: head_mean.iter().map(|&w| Some(w)).collect(),
+            entropy: vec![true; entropies],
         }
     }
 
@@ -155,9 +166,9 @@ mod tests {
     fn present_and_valid() {
         check(all(4, &[4, 4, 4], 3), Schedule::TvCache, Ok(true));
         check(all(4, &[4, 4, 4], 3), Schedule::VlaCache, Ok(true));
-        // Each schedule reads only its own input: the other may be anything.
-        check(all(4, &[4, 4, 4], 7), Schedule::TvCache, Ok(true));
-        check(all(4, &[9], 3), Schedule::VlaCache, Ok(true));
+        // Each schedule reads only its own input: the other may be missing anywhere.
+        check(all(4, &[4, 4, 4], 2), Schedule::TvCache, Ok(true));
+        check(all(4, &[4, 9], 3), Schedule::VlaCache, Ok(true));
     }
 
     #[test]
@@ -168,15 +179,20 @@ mod tests {
         };
         check(no_per_head, Schedule::TvCache, Ok(false));
         let no_head_mean = Inputs {
-            head_mean: None,
-            ..all(9, &[4, 4, 4], 3)
+            head_mean: vec![Some(4), None, Some(4)],
+            ..all(9, &[], 3)
         };
         check(no_head_mean, Schedule::TvCache, Ok(false));
         let no_entropy = Inputs {
-            entropies: None,
-            ..all(9, &[4, 4, 4], 3)
+            entropy: vec![true, false, true],
+            ..all(9, &[4, 4, 4], 0)
         };
         check(no_entropy, Schedule::VlaCache, Ok(false));
+        check(
+            all(4, &[4, 4, 4], 3),
+            Schedule::VlaCache,
+            Ok(true), // the control: the same capture with every entropy present
+        );
     }
 
     #[test]
@@ -190,7 +206,7 @@ mod tests {
             }),
         );
         check(
-            all(4, &[4, 4], 3),
+            all(4, &[4, 4], 2),
             Schedule::TvCache,
             Err(MethodsError::HeadMeanCount {
                 blocks: 2,
@@ -207,7 +223,7 @@ mod tests {
             }),
         );
         check(
-            all(4, &[4, 4, 4], 4),
+            all(4, &[4, 4, 4, 4], 4),
             Schedule::VlaCache,
             Err(MethodsError::EntropyCount {
                 entropies: 4,

@@ -37,6 +37,9 @@ pub struct RoutingStats {
     pub relevance_layer: Option<usize>,
     /// `P_static`, similarity descending.
     pub p_static: Vec<usize>,
+    /// The patch similarity of every visual token to the previous step that `P_static` was
+    /// chosen by (eq. 1), in token order.
+    pub similarity: Vec<f32>,
     /// The head set `M_l`, best first (every head, ascending, for the all-head methods).
     pub heads: Vec<usize>,
     /// `P_task`, the interaction-critical tokens.
@@ -59,6 +62,7 @@ impl RoutingStats {
             outcome,
             relevance_layer: None,
             p_static: Vec::new(),
+            similarity: Vec::new(),
             heads: Vec::new(),
             p_task: TokenSet::empty(visual_tokens),
             p_reuse: Vec::new(),

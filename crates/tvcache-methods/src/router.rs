@@ -1,3 +1,4 @@
+use ndarray::ArrayView2;
 use tvcache_heads::{
     HeadBudget, ScoreWeights, TaskRule, reuse_tokens, score_heads, select_heads, select_task,
     token_relevance,
@@ -6,23 +7,29 @@ use tvcache_layers::{
     DepthSchedule, LayersError, SelectionConfig, TvCacheSchedule, VlaCacheSchedule, layer_entropy,
     select_layers, stability_scores,
 };
-use tvcache_similarity::{Frame, SimilarityConfig};
-use tvcache_types::{Plan, Retention, VisualGrid};
+use tvcache_similarity::SimilarityConfig;
+use tvcache_types::{CaptureRequest, Frame, LayerAttention, Plan, Retention, VisualGrid};
 
 use crate::previous_step::LayerInput;
+use crate::pruner::Pruner;
 use crate::routed::reuse_layers;
 use crate::timings::Stopwatch;
 use crate::{
-    Method, MethodsError, Needs, Outcome, PreviousStep, Relevance, ReuseOrder, Routed,
-    RouterConfig, RoutingStats, Schedule,
+    Method, MethodsError, Outcome, PreviousStep, Relevance, ReuseOrder, Routed, RouterConfig,
+    RoutingStats, Schedule,
 };
 
-/// The per-step router of one method, validated for one model and one retention ratio.
+/// The per-step decisions of one method, validated for one model and one retention ratio: every
+/// method, caching or pruning, is a `Router`.
 ///
-/// Each step it turns what the previous step left ([`PreviousStep`]) and the current frames
-/// into the model's [`Plan`]: `P_static` by patch similarity (§III-B), `P_task` by head-filtered
-/// or all-head relevance (§III-C), `P_reuse = P_static \ P_task`, and the layers where
-/// `P_reuse` is reused (§III-D, or VLA-Cache's schedule).
+/// Before a step it turns what the previous step left ([`PreviousStep`]) and the current frames
+/// into the model's [`Plan`] ([`Router::route`]): `P_static` by patch similarity (§III-B),
+/// `P_task` by head-filtered or all-head relevance (§III-C), `P_reuse = P_static \ P_task`, and
+/// the layers where `P_reuse` is reused (§III-D, or VLA-Cache's schedule). During the step the
+/// model asks it what to capture at each layer ([`Router::request`]) and hands it the visual
+/// embeddings before the first layer ([`Router::before_backbone`], DivPrune) and the captured
+/// attention after each layer ([`Router::after_layer`], FastV and SparseVLM), where a pruning
+/// baseline writes its drops into the plan.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Router {
     method: Method,
@@ -35,6 +42,7 @@ pub struct Router {
     relevance_layer: usize,
     tvcache: TvCacheSchedule,
     vla_cache: VlaCacheSchedule,
+    pruner: Option<Pruner>,
 }
 
 impl Router {
@@ -73,6 +81,10 @@ impl Router {
             }
             .into());
         }
+        let pruner = method
+            .pruning()
+            .map(|p| Pruner::new(p, layers, grid.num_tokens(), retention))
+            .transpose()?;
         Ok(Router {
             method,
             grid,
@@ -84,6 +96,7 @@ impl Router {
             relevance_layer,
             tvcache,
             vla_cache,
+            pruner,
         })
     }
 
@@ -112,15 +125,58 @@ impl Router {
         self.relevance_layer
     }
 
-    /// What the model must capture in this step's forward for the next step to be routed.
-    pub fn needs(&self) -> Needs {
-        match self.method.mechanisms() {
-            None => Needs::NOTHING,
-            Some((_, schedule)) => Needs {
-                per_head_layer: Some(self.relevance_layer),
-                head_mean_all_layers: schedule == Schedule::TvCache,
-                full_entropy_all_layers: schedule == Schedule::VlaCache,
+    /// What the model must capture at `layer` of this step's forward: what the next step's
+    /// routing reads (the per-head block of the relevance layer; every layer's head mean for
+    /// TVCache's schedule or full entropy for VLA-Cache's) and what a pruning baseline decides on
+    /// inside this step.
+    pub fn request(&self, layer: usize) -> CaptureRequest {
+        let routing = match self.method.mechanisms() {
+            None => CaptureRequest::NONE,
+            Some((_, schedule)) => CaptureRequest {
+                per_head: layer == self.relevance_layer,
+                head_mean: schedule == Schedule::TvCache,
+                action_mean: false,
+                full_entropy: schedule == Schedule::VlaCache,
             },
+        };
+        let pruning = self
+            .pruner
+            .as_ref()
+            .map_or(CaptureRequest::NONE, |p| p.request(layer));
+        routing.union(pruning)
+    }
+
+    /// Whether [`Router::before_backbone`] reads the visual embeddings (DivPrune), so the model
+    /// copies them to the host only then.
+    pub fn reads_embeddings(&self) -> bool {
+        self.pruner.as_ref().is_some_and(Pruner::reads_embeddings)
+    }
+
+    /// The decision before the first layer, on the step's visual input embeddings `[L_v, d]`:
+    /// DivPrune drops all but a diverse `⌈r·L_v⌉` from layer 0. A no-op for every other method.
+    pub fn before_backbone(
+        &self,
+        visual: ArrayView2<'_, f32>,
+        plan: &mut Plan,
+    ) -> Result<(), MethodsError> {
+        match &self.pruner {
+            Some(p) => p.before_backbone(visual, plan),
+            None => Ok(()),
+        }
+    }
+
+    /// The decision after `layer`, on what was captured there: FastV after `K − 1`, SparseVLM
+    /// after each of its pruning layers drop tokens from the deeper layers. A no-op elsewhere
+    /// and for every other method.
+    pub fn after_layer(
+        &self,
+        layer: usize,
+        attention: &LayerAttention,
+        plan: &mut Plan,
+    ) -> Result<(), MethodsError> {
+        match &self.pruner {
+            Some(p) => p.after_layer(layer, attention, plan),
+            None => Ok(()),
         }
     }
 
@@ -142,7 +198,9 @@ impl Router {
             return Ok(self.compute_all(Outcome::FirstStep, clock));
         };
         let visual = self.grid.num_tokens();
-        let Some(attention) = previous.attention(schedule, visual, self.layers)? else {
+        let Some(attention) =
+            previous.attention(schedule, self.relevance_layer, visual, self.layers)?
+        else {
             return Ok(self.compute_all(Outcome::NoAttention, clock));
         };
         clock.skip();
@@ -193,9 +251,9 @@ impl Router {
                 (plan, entropies, Some(choice))
             }
             LayerInput::FullEntropy(entropies) => {
-                let plan = self.vla_cache.plan(entropies, visual, &p_reuse)?;
+                let plan = self.vla_cache.plan(&entropies, visual, &p_reuse)?;
                 clock.lap(|t| &mut t.layer_selection);
-                (plan, entropies.to_vec(), None)
+                (plan, entropies, None)
             }
         };
 
@@ -203,6 +261,7 @@ impl Router {
             outcome: Outcome::Routed,
             relevance_layer: Some(self.relevance_layer),
             p_static: p_static.ordered,
+            similarity: p_static.similarity,
             heads,
             p_task,
             p_reuse,
@@ -232,6 +291,7 @@ impl Router {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::SparseVlm;
     use crate::fixture::{Scenario, random_case};
     use proptest::prelude::*;
     use std::time::Duration;
@@ -415,7 +475,7 @@ mod tests {
             t.layer_selection,
         ];
         assert_eq!(routing, [Duration::ZERO; 4], "no routing at all");
-        assert!(r.needs().is_nothing());
+        assert!((0..8).all(|l| !r.request(l).any()), "nothing captured");
         // Not even the frames are read: a vanilla step with no frames is fine.
         assert!(r.route(None, &[]).is_ok());
     }
@@ -424,8 +484,6 @@ mod tests {
     fn first_step_and_missing_attention_compute_all() {
         let s = Scenario::new();
         let (prev, cur) = (s.prev_frames(), s.cur_frames());
-        let views = s.head_mean_views();
-        let c = s.per_head();
         for method in [
             Method::VlaCache,
             Method::TvCache,
@@ -442,36 +500,73 @@ mod tests {
             assert_eq!(bare.plan, Plan::compute_all(8, 8), "{method}");
             assert_eq!(bare.stats.outcome, Outcome::NoAttention);
             // Relevance present, but not what this method's schedule reads.
-            let other = match method.mechanisms() {
-                Some((_, Schedule::TvCache)) => PreviousStep {
-                    full_entropy: Some(&s.full_entropy),
-                    per_head: Some(c),
-                    ..PreviousStep::frames_only(&prev)
-                },
-                _ => PreviousStep {
-                    head_mean: Some(&views),
-                    per_head: Some(c),
-                    ..PreviousStep::frames_only(&prev)
-                },
+            let tvcache_schedule = matches!(method.mechanisms(), Some((_, Schedule::TvCache)));
+            let other = s.capture(r.relevance_layer(), !tvcache_schedule, tvcache_schedule);
+            let previous = PreviousStep {
+                frames: &prev,
+                capture: &other,
             };
-            let routed = r.route(Some(&other), &cur).expect("other schedule's input");
+            let routed = r
+                .route(Some(&previous), &cur)
+                .expect("other schedule's input");
+            assert_eq!(routed.stats.outcome, Outcome::NoAttention, "{method}");
+            // The per-head block at another layer than the relevance layer is not relevance.
+            let elsewhere = s.capture(r.relevance_layer() + 1, true, true);
+            let previous = PreviousStep {
+                frames: &prev,
+                capture: &elsewhere,
+            };
+            let routed = r.route(Some(&previous), &cur).expect("no relevance block");
             assert_eq!(routed.stats.outcome, Outcome::NoAttention, "{method}");
         }
     }
 
     #[test]
-    fn needs_per_method() {
-        let needs = |m| router(m).needs();
-        let n = |per_head_layer, head_mean_all_layers, full_entropy_all_layers| Needs {
-            per_head_layer,
-            head_mean_all_layers,
-            full_entropy_all_layers,
+    fn requests_per_method() {
+        // (per_head, head_mean, action_mean, full_entropy) at every layer of 8.
+        let requests = |m| -> Vec<(bool, bool, bool, bool)> {
+            let r = router(m);
+            (0..8)
+                .map(|l| r.request(l))
+                .map(|q| (q.per_head, q.head_mean, q.action_mean, q.full_entropy))
+                .collect()
         };
-        assert_eq!(needs(Method::Vanilla), Needs::NOTHING);
-        assert_eq!(needs(Method::VlaCache), n(Some(3), false, true));
-        assert_eq!(needs(Method::TvCache), n(Some(3), true, false));
-        assert_eq!(needs(Method::VlaCacheHead), n(Some(3), false, true));
-        assert_eq!(needs(Method::VlaCacheLayer), n(Some(3), true, false));
+        let at = |layers: &[usize], f: fn(bool) -> (bool, bool, bool, bool)| {
+            (0..8).map(|l| f(layers.contains(&l))).collect::<Vec<_>>()
+        };
+        // The relevance layer is 3 = ⌊15·8/32⌋.
+        assert_eq!(
+            requests(Method::Vanilla),
+            at(&[], |_| (false, false, false, false))
+        );
+        for m in [Method::VlaCache, Method::VlaCacheHead] {
+            assert_eq!(requests(m), at(&[3], |x| (x, false, false, true)), "{m}");
+        }
+        for m in [Method::TvCache, Method::VlaCacheLayer] {
+            assert_eq!(requests(m), at(&[3], |x| (x, true, false, false)), "{m}");
+        }
+        // FastV ranks with layer K − 1 = 1; SparseVLM prunes after {2, 6, 15} of 32 → {0, 2, 4}
+        // of 8 (`scaled_prune_layers`); DivPrune reads the embeddings, no attention.
+        assert_eq!(
+            requests(Method::FastV),
+            at(&[1], |x| (false, false, x, false))
+        );
+        let sparse = SparseVlm::new(8, s_retention(), 8).expect("valid");
+        assert_eq!(
+            requests(Method::SparseVlm),
+            at(sparse.prune_layers(), |x| (false, x, false, false))
+        );
+        assert_eq!(
+            requests(Method::DivPrune),
+            at(&[], |_| (false, false, false, false))
+        );
+        let reads = |m| router(m).reads_embeddings();
+        assert!(reads(Method::DivPrune));
+        assert!(Method::ALL.iter().filter(|&&m| reads(m)).count() == 1);
+    }
+
+    fn s_retention() -> Retention {
+        Scenario::new().retention
     }
 
     #[test]
@@ -486,6 +581,7 @@ mod tests {
         assert_eq!(
             err(Method::TvCache, |s| {
                 s.head_mean.pop();
+                s.full_entropy.pop();
             }),
             MethodsError::HeadMeanCount {
                 blocks: 7,
@@ -502,8 +598,11 @@ mod tests {
         let small = vec![0u8; 2 * 2 * 3];
         let wrong = [Frame::new(2, 2, &small).expect("2·2·3 bytes")];
         let prev = s.prev_frames();
-        let views = s.head_mean_views();
-        let previous = s.previous(&prev, &views);
+        let capture = s.full_capture(&router(Method::TvCache));
+        let previous = PreviousStep {
+            frames: &prev,
+            capture: &capture,
+        };
         let e = router(Method::TvCache)
             .route(Some(&previous), &wrong)
             .expect_err("wrong frame");

@@ -56,11 +56,23 @@ pub enum ModelError {
     /// A plan or cache that does not fit the model.
     #[error(transparent)]
     Cache(#[from] tvcache_cache::CacheError),
+    /// A recorded episode could not be read.
+    #[error(transparent)]
+    Episode(#[from] tvcache_episodes::EpisodeError),
+    /// An episode recorded at a rate that is not a whole multiple of the control rate.
+    #[error("{}: field `fps`: {fps} is not a multiple of the control rate {control_hz} Hz (--control-hz)", file.display())]
+    FrameRate {
+        /// The episode's `episode.json`.
+        file: std::path::PathBuf,
+        /// Its frame rate.
+        fps: f64,
+        /// The policy's control rate.
+        control_hz: f64,
+    },
     /// A plan edit out of range.
     #[error(transparent)]
     Plan(#[from] tvcache_types::TypesError),
-    /// A caller's hook (a [`crate::Probe`] or a [`crate::Vla::step_prepared`] callback) failed
-    /// with its own error.
+    /// A caller's hook (a [`crate::Probe`]) failed with its own error.
     #[error("hook `{hook}` failed: {source}")]
     Hook {
         /// Which hook.

@@ -4,7 +4,7 @@
 use burn::nn::{Linear, RmsNorm};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::llama::{linear_from, norm_from};
+use crate::nn::{linear_from, norm_from};
 
 /// A seeded generator of model weights (SplitMix64 with Box–Muller normals).
 #[derive(Debug, Clone)]

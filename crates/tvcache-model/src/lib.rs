@@ -23,26 +23,27 @@ mod error;
 pub mod flops;
 mod init;
 mod llama;
+mod nn;
 mod planned;
 mod tokenizer;
 mod train;
+mod train_data;
 mod vla;
+mod vla_config;
+mod vla_file;
 mod weights;
 
 pub use burn::tensor::{Device, Tensor, TensorData};
 pub use config::{HfLlamaConfig, HfRopeParameters, LlamaConfig};
 pub use error::ModelError;
 pub use init::Init;
-pub use llama::{
-    Attention, DecoderLayer, Llama, Mlp, Rope, apply_rope, attention_mask, index_tensor,
-};
-pub use planned::{
-    CaptureRequest, KvCache, KvStorage, LayerAttention, NoProbe, PlannedOutput, Probe,
-    full_attention_entropy,
-};
+pub use llama::Llama;
+pub use planned::{KvCache, KvStorage, NoProbe, PlannedOutput, Probe, full_attention_entropy};
 pub use tokenizer::{PROMPT_TEMPLATE, Tokenizer, prompt, split_words};
 pub use train::{Batch, OptimSettings, Trainer, l1_loss, learning_rate};
-pub use vla::{Observation, Prepare, StepOutput, Vla, VlaConfig, VlaFile, patchify};
+pub use train_data::{Sample, TrainingData, q99_bounds};
+pub use vla::{Observation, StepOutput, Vla, patchify};
+pub use vla_config::{VlaConfig, VlaFile};
 pub use weights::{
     NamedTensor, TensorFile, llama_tensors, load_hf_llama, load_llama_tensors, read_hf_config,
     write_safetensors,
@@ -73,18 +74,10 @@ impl Backend {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so a
-/// reader never sees a half-written file.
-pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
-    let io = |source| ModelError::Io {
+/// Writes `bytes` to `path` whole or not at all (`tvcache_fs`), the error naming the file.
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
+    tvcache_fs::atomic_write(path, bytes).map_err(|source| ModelError::Io {
         path: path.to_owned(),
         source,
-    };
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    })
 }

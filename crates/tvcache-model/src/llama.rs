@@ -5,7 +5,7 @@
 //! which training and the Hugging Face conformance test use. The plan-driven forward that
 //! skips reused tokens lives in `planned.rs` and calls the same per-layer pieces.
 
-use burn::module::{Module, Param};
+use burn::module::Module;
 use burn::nn::{Linear, RmsNorm};
 use burn::tensor::activation::{silu, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -15,45 +15,45 @@ use crate::init::Init;
 
 /// Multi-head self-attention with grouped key/value heads.
 #[derive(Module, Debug)]
-pub struct Attention {
+pub(crate) struct Attention {
     /// `[d, N_H·hd]`.
-    pub q_proj: Linear,
+    pub(crate) q_proj: Linear,
     /// `[d, N_KV·hd]`.
-    pub k_proj: Linear,
+    pub(crate) k_proj: Linear,
     /// `[d, N_KV·hd]`.
-    pub v_proj: Linear,
+    pub(crate) v_proj: Linear,
     /// `[N_H·hd, d]`.
-    pub o_proj: Linear,
+    pub(crate) o_proj: Linear,
 }
 
 /// The SwiGLU MLP: `down(silu(gate(x)) ⊙ up(x))`.
 #[derive(Module, Debug)]
-pub struct Mlp {
+pub(crate) struct Mlp {
     /// `[d, m]`.
-    pub gate_proj: Linear,
+    pub(crate) gate_proj: Linear,
     /// `[d, m]`.
-    pub up_proj: Linear,
+    pub(crate) up_proj: Linear,
     /// `[m, d]`.
-    pub down_proj: Linear,
+    pub(crate) down_proj: Linear,
 }
 
 /// One pre-norm decoder layer.
 #[derive(Module, Debug)]
-pub struct DecoderLayer {
+pub(crate) struct DecoderLayer {
     /// Norm before attention.
-    pub input_layernorm: RmsNorm,
+    pub(crate) input_layernorm: RmsNorm,
     /// Self-attention.
-    pub self_attn: Attention,
+    pub(crate) self_attn: Attention,
     /// Norm before the MLP.
-    pub post_attention_layernorm: RmsNorm,
+    pub(crate) post_attention_layernorm: RmsNorm,
     /// The MLP.
-    pub mlp: Mlp,
+    pub(crate) mlp: Mlp,
 }
 
 /// Rotary tables for positions `0..max_positions`, HF layout: `cos/sin[p] = [f, f]` with
 /// `f_i = p · θ^(−2i/hd)`, `i < hd/2`.
 #[derive(Debug, Clone)]
-pub struct Rope {
+pub(crate) struct Rope {
     cos: Tensor<2>,
     sin: Tensor<2>,
 }
@@ -62,9 +62,9 @@ pub struct Rope {
 #[derive(Module, Debug)]
 pub struct Llama {
     /// Decoder layers, shallow to deep.
-    pub layers: Vec<DecoderLayer>,
+    pub(crate) layers: Vec<DecoderLayer>,
     /// Final RMSNorm.
-    pub norm: RmsNorm,
+    pub(crate) norm: RmsNorm,
     #[module(skip)]
     config: LlamaConfig,
     #[module(skip)]
@@ -119,7 +119,7 @@ impl Rope {
 ///
 /// # Shapes
 /// - x: `[B, n, heads, hd]`; cos, sin: `[1, n, 1, hd]`
-pub fn apply_rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
+pub(crate) fn apply_rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
     let hd = x.dims()[3];
     let half = hd / 2;
     let x1 = x.clone().narrow(3, 0, half);
@@ -131,7 +131,11 @@ pub fn apply_rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tensor<4> {
 /// The additive attention mask: query `q` may see key `k` when `pos_k ≤ pos_q`, and a query at
 /// or after `bidirectional_from` sees every key (the action queries of OpenVLA-OFT's parallel
 /// decoding attend to everything and to each other).
-pub fn attention_mask(q_pos: &[usize], k_pos: &[usize], bidirectional_from: usize) -> Vec<f32> {
+pub(crate) fn attention_mask(
+    q_pos: &[usize],
+    k_pos: &[usize],
+    bidirectional_from: usize,
+) -> Vec<f32> {
     let mut mask = Vec::with_capacity(q_pos.len() * k_pos.len());
     for &q in q_pos {
         let all = q >= bidirectional_from;
@@ -147,7 +151,7 @@ pub fn attention_mask(q_pos: &[usize], k_pos: &[usize], bidirectional_from: usiz
 }
 
 /// A position list as an index tensor.
-pub fn index_tensor(indices: &[usize], device: &Device) -> Tensor<1, Int> {
+pub(crate) fn index_tensor(indices: &[usize], device: &Device) -> Tensor<1, Int> {
     let data: Vec<i64> = indices.iter().map(|&i| i as i64).collect();
     Tensor::from_data(TensorData::new(data, [indices.len()]), device)
 }
@@ -258,7 +262,7 @@ impl Llama {
     }
 
     /// Assembles a backbone from loaded layers (the checkpoint loaders use this).
-    pub fn from_parts(
+    pub(crate) fn from_parts(
         config: LlamaConfig,
         layers: Vec<DecoderLayer>,
         norm: RmsNorm,
@@ -278,7 +282,7 @@ impl Llama {
     }
 
     /// The rotary tables.
-    pub fn rope(&self) -> &Rope {
+    pub(crate) fn rope(&self) -> &Rope {
         &self.rope
     }
 
@@ -319,21 +323,5 @@ impl Llama {
             h = h + layer.mlp.forward(x);
         }
         self.norm.forward(h)
-    }
-}
-
-/// Builds a [`Linear`] from a `[d_in, d_out]` weight (burn's layout) and an optional bias.
-pub fn linear_from(weight: Tensor<2>, bias: Option<Tensor<1>>) -> Linear {
-    Linear {
-        weight: Param::from_tensor(weight),
-        bias: bias.map(Param::from_tensor),
-    }
-}
-
-/// Builds an [`RmsNorm`] from its scale.
-pub fn norm_from(gamma: Tensor<1>, eps: f64) -> RmsNorm {
-    RmsNorm {
-        gamma: Param::from_tensor(gamma),
-        epsilon: eps,
     }
 }

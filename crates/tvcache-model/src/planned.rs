@@ -8,9 +8,9 @@
 //! tokens; the rows are re-gathered only at layers where some token's fate changes.
 
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
-use ndarray::{Array2, Array3};
+use ndarray::{Array2, Array3, ArrayView2};
 use tvcache_cache::{CacheLayout, CacheStore, EnforceReport};
-use tvcache_types::{Fate, Plan, TokenLayout};
+use tvcache_types::{CaptureRequest, Fate, LayerAttention, Plan, TokenLayout};
 
 use crate::ModelError;
 use crate::flops::{FlopCount, convention_layer_flops};
@@ -26,50 +26,24 @@ pub struct KvStorage {
 /// The cache a planned forward reads and writes: bookkeeping from `tvcache-cache`, tensors here.
 pub type KvCache = CacheStore<KvStorage>;
 
-/// Which slices of a layer's attention a [`Probe`] wants.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct CaptureRequest {
-    /// Text→vision block per head, `[N_H, L_t, L_v]`.
-    pub per_head: bool,
-    /// Text→vision block averaged over heads, `[L_t, L_v]`.
-    pub head_mean: bool,
-    /// Action-query→vision rows averaged over heads, `[L_a, L_v]`.
-    pub action_mean: bool,
-    /// Mean row entropy of the head-mean attention over every query row and every key
-    /// (VLA-Cache's layer signal), computed on the device.
-    pub full_entropy: bool,
-}
-
-impl CaptureRequest {
-    /// Nothing: the forward pays nothing for capture.
-    pub const NONE: CaptureRequest = CaptureRequest {
-        per_head: false,
-        head_mean: false,
-        action_mean: false,
-        full_entropy: false,
-    };
-
-    fn any(&self) -> bool {
-        self.per_head || self.head_mean || self.action_mean || self.full_entropy
-    }
-}
-
-/// Attention captured at one layer; columns are all `L_v` visual tokens (dropped ones are 0).
-#[derive(Debug, Clone, Default)]
-pub struct LayerAttention {
-    /// `[N_H, L_t, L_v]` if requested.
-    pub per_head: Option<Array3<f32>>,
-    /// `[L_t, L_v]` if requested.
-    pub head_mean: Option<Array2<f32>>,
-    /// `[L_a, L_v]` if requested.
-    pub action_mean: Option<Array2<f32>>,
-    /// VLA-Cache's layer entropy if requested (see [`full_attention_entropy`]).
-    pub full_entropy: Option<f32>,
-}
-
-/// Observes the forward layer by layer: says what to capture, receives it, and may drop visual
-/// tokens for the deeper layers (what FastV and SparseVLM decide inside the forward).
+/// Observes the forward: may drop visual tokens before the first layer from their input
+/// embeddings (what DivPrune decides), and layer by layer says what to capture, receives it,
+/// and may drop visual tokens for the deeper layers (what FastV and SparseVLM decide).
 pub trait Probe {
+    /// Whether [`Probe::before_backbone`] reads the visual embeddings; only then are they copied
+    /// to the host.
+    fn reads_embeddings(&self) -> bool {
+        false
+    }
+    /// Called before the first layer with the visual rows of the input embeddings `[L_v, d]`
+    /// when [`Probe::reads_embeddings`]; may call `plan.set_drop_from(j, l)` for any layer.
+    fn before_backbone(
+        &mut self,
+        _visual: ArrayView2<'_, f32>,
+        _plan: &mut Plan,
+    ) -> Result<(), ModelError> {
+        Ok(())
+    }
     /// What to capture at `layer`.
     fn request(&self, layer: usize) -> CaptureRequest;
     /// Called after `layer` with what was captured; may call `plan.set_drop_from(j, l)` for
@@ -149,9 +123,10 @@ impl Llama {
 
     /// Runs one step under `plan`, reading and writing `cache`.
     ///
-    /// The cache first refuses reuses it cannot serve (first step of an episode, entries never
-    /// computed at a layer, entries older than the cache's maximum age); `plan` is updated to
-    /// what was actually executed, including drops a `probe` added.
+    /// The probe first sees the visual input embeddings if it reads them
+    /// ([`Probe::before_backbone`]); then the cache refuses reuses it cannot serve (first step of
+    /// an episode, entries never computed at a layer, entries older than the cache's maximum
+    /// age); `plan` is updated to what was actually executed, including drops a `probe` added.
     ///
     /// # Shapes
     /// - embeds: `[L, d]` in `layout` order (rows of visual tokens reused from layer 0 are
@@ -192,6 +167,21 @@ impl Llama {
                 got: format!("{seq} tokens"),
                 expected: format!("at most max_position_embeddings = {}", cfg.max_positions),
             });
+        }
+        if probe.reads_embeddings() {
+            // [L, d] → the visual rows [L_v, d], on the host
+            let rows = host(
+                embeds.clone().narrow(0, layout.bos, layout.visual),
+                "embeddings",
+            )?;
+            let view = ArrayView2::from_shape((layout.visual, d), &rows).map_err(|_| {
+                ModelError::Shape {
+                    what: "visual embeddings",
+                    got: format!("{} values", rows.len()),
+                    expected: format!("{} rows of {d}", layout.visual),
+                }
+            })?;
+            probe.before_backbone(view, plan)?;
         }
         cache.begin_step();
         let enforced = cache.enforce(plan)?;
@@ -283,7 +273,7 @@ impl Llama {
 
             let request = probe.request(l);
             if request.any() {
-                let captured = capture(probs, request, layout, &r.keyed, n_c);
+                let captured = capture(probs, request, layout, &r.keyed, n_c)?;
                 probe.after_layer(l, captured, plan)?;
             }
         }
@@ -407,7 +397,7 @@ fn capture(
     layout: &TokenLayout,
     keyed: &[usize],
     n_c: usize,
-) -> LayerAttention {
+) -> Result<LayerAttention, ModelError> {
     let [_, heads, _, _] = probs.dims();
     let n_keyed = keyed.len();
     let full = request.full_entropy.then(|| probs.clone());
@@ -428,7 +418,7 @@ fn capture(
     };
     let mut captured = LayerAttention::default();
     if request.per_head {
-        let data = host(text());
+        let data = host(text(), "per-head attention")?;
         let mut out = Array3::<f32>::zeros((heads, layout.text, layout.visual));
         for n in 0..heads {
             let block = spread(
@@ -440,16 +430,19 @@ fn capture(
         captured.per_head = Some(out);
     }
     if request.head_mean {
-        captured.head_mean = Some(spread(&host(text().mean_dim(1)), layout.text));
+        captured.head_mean = Some(spread(
+            &host(text().mean_dim(1), "head-mean attention")?,
+            layout.text,
+        ));
     }
     if request.action_mean {
         let rows = vis.narrow(2, action_row, layout.action).mean_dim(1);
-        captured.action_mean = Some(spread(&host(rows), layout.action));
+        captured.action_mean = Some(spread(&host(rows, "action attention")?, layout.action));
     }
     if let Some(probs) = probs {
-        captured.full_entropy = Some(full_attention_entropy(probs));
+        captured.full_entropy = Some(full_attention_entropy(probs)?);
     }
-    captured
+    Ok(captured)
 }
 
 /// VLA-Cache's layer entropy, from its public code: average the attention over heads, take the
@@ -459,18 +452,30 @@ fn capture(
 ///
 /// # Shapes
 /// - probs: `[1, N_H, n_q, n_k]` → one number
-pub fn full_attention_entropy(probs: Tensor<4>) -> f32 {
+pub fn full_attention_entropy(probs: Tensor<4>) -> Result<f32, ModelError> {
     let mean = probs.mean_dim(1);
     let terms = mean.clone() * mean.clamp_min(1e-30).log();
     let entropy = terms.sum_dim(3).neg().mean();
-    entropy
-        .into_data()
-        .try_to_vec::<f32>()
-        .ok()
-        .and_then(|v| v.first().copied())
-        .unwrap_or(f32::NAN)
+    host(entropy, "attention entropy")?
+        .first()
+        .copied()
+        .ok_or_else(|| ModelError::Shape {
+            what: "attention entropy",
+            got: "no value".into(),
+            expected: "one value".into(),
+        })
 }
 
-fn host(t: Tensor<4>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().unwrap_or_default()
+/// A tensor's values on the host, as `f32`; `what` names it in the error.
+pub(crate) fn host<const D: usize>(
+    t: Tensor<D>,
+    what: &'static str,
+) -> Result<Vec<f32>, ModelError> {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| ModelError::Shape {
+            what,
+            got: format!("{e:?}"),
+            expected: "f32 values".into(),
+        })
 }

@@ -2,9 +2,9 @@
 //! on the L1 loss of normalised action chunks out.
 //!
 //! The loss is OpenVLA-OFT's: the mean absolute error between the predicted and the expert's
-//! action chunk, both normalised to `[-1, 1]` with the bounds stored in the model. The trainer
-//! owns no data pipeline and no files beyond the optimizer state: the CLI samples batches, logs
-//! and checkpoints.
+//! action chunk, both normalised to `[-1, 1]` with the bounds stored in the model. The data pipeline
+//! (episodes in memory, sample order, host batches) is [`crate::TrainingData`]; the trainer owns
+//! no files beyond the optimizer state: the CLI logs and checkpoints.
 
 use std::path::Path;
 

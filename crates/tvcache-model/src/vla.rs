@@ -8,150 +8,19 @@
 //! chunk (OFT instead spends one query per action dimension; one per step keeps the sequence
 //! short, see `docs/method.md`).
 
-use std::path::Path;
-
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, Linear};
 use burn::tensor::{Device, Tensor, TensorData};
-use serde::{Deserialize, Serialize};
-use tvcache_types::{Plan, TokenLayout, VisualGrid};
+use tvcache_types::{Frame, Plan, TokenLayout, VisualGrid};
 
 use crate::ModelError;
 use crate::config::LlamaConfig;
 use crate::flops::FlopCount;
 use crate::init::Init;
-use crate::llama::{Llama, linear_from};
-use crate::planned::{KvCache, PlannedOutput, Probe};
+use crate::llama::Llama;
+use crate::planned::{KvCache, PlannedOutput, Probe, host};
 use crate::tokenizer::Tokenizer;
-use crate::weights::{
-    NamedTensor, TensorFile, llama_tensors, load_llama_tensors, read_hf_config, write_safetensors,
-};
-
-/// `vla.json`: the wrapper's configuration as stored next to the weights.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct VlaFile {
-    /// Patch rows per camera.
-    pub grid_rows: usize,
-    /// Patch columns per camera.
-    pub grid_cols: usize,
-    /// Patch side in pixels (14 in OpenVLA).
-    pub patch: usize,
-    /// Cameras per step.
-    pub cameras: usize,
-    /// Action dimensions `A`.
-    pub action_dim: usize,
-    /// Steps per predicted chunk (= action queries).
-    pub chunk: usize,
-    /// Proprioception values per step (0: no proprio token).
-    #[serde(default)]
-    pub proprio_dim: usize,
-    /// Per-dimension bounds that map normalised actions in `[-1, 1]` back to robot units.
-    #[serde(default)]
-    pub action_low: Option<Vec<f32>>,
-    /// See `action_low`.
-    #[serde(default)]
-    pub action_high: Option<Vec<f32>>,
-    /// The action dimension that opens/closes the gripper (compared by sign in the proxies).
-    #[serde(default)]
-    pub gripper_dim: Option<usize>,
-}
-
-/// The validated wrapper configuration.
-#[derive(Debug, Clone, PartialEq)]
-pub struct VlaConfig {
-    /// The visual grid.
-    pub grid: VisualGrid,
-    /// Action dimensions.
-    pub action_dim: usize,
-    /// Action queries / chunk length.
-    pub chunk: usize,
-    /// Proprio width (0 = none).
-    pub proprio_dim: usize,
-    /// Un-normalisation bounds, if trained.
-    pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
-    /// The gripper's action dimension, if any.
-    pub gripper_dim: Option<usize>,
-}
-
-impl VlaConfig {
-    /// Validates `vla.json`; `file` names it in errors.
-    pub fn from_file(f: &VlaFile, file: &str) -> Result<Self, ModelError> {
-        let bad = |field: &'static str, value: String, reason: &'static str| ModelError::Config {
-            file: file.to_owned(),
-            field,
-            value,
-            reason,
-        };
-        let grid = VisualGrid::new(f.grid_rows, f.grid_cols, f.patch, f.cameras).map_err(|e| {
-            bad(
-                "grid",
-                e.to_string(),
-                "every grid dimension must be positive",
-            )
-        })?;
-        if f.action_dim == 0 {
-            return Err(bad("action_dim", "0".into(), "must be positive"));
-        }
-        if f.chunk == 0 {
-            return Err(bad("chunk", "0".into(), "must be positive"));
-        }
-        let action_bounds = match (&f.action_low, &f.action_high) {
-            (None, None) => None,
-            (Some(lo), Some(hi)) if lo.len() == f.action_dim && hi.len() == f.action_dim => {
-                if lo
-                    .iter()
-                    .zip(hi)
-                    .any(|(l, h)| !(l.is_finite() && h.is_finite() && h >= l))
-                {
-                    return Err(bad(
-                        "action_high",
-                        format!("{hi:?}"),
-                        "bounds must be finite with high ≥ low",
-                    ));
-                }
-                Some((lo.clone(), hi.clone()))
-            }
-            _ => {
-                return Err(bad(
-                    "action_low",
-                    format!("{:?}", f.action_low),
-                    "action_low and action_high need action_dim values each",
-                ));
-            }
-        };
-        if let Some(g) = f.gripper_dim.filter(|&g| g >= f.action_dim) {
-            return Err(bad(
-                "gripper_dim",
-                g.to_string(),
-                "must be below action_dim",
-            ));
-        }
-        Ok(VlaConfig {
-            grid,
-            action_dim: f.action_dim,
-            chunk: f.chunk,
-            proprio_dim: f.proprio_dim,
-            action_bounds,
-            gripper_dim: f.gripper_dim,
-        })
-    }
-
-    /// The file form.
-    pub fn to_file(&self) -> VlaFile {
-        VlaFile {
-            grid_rows: self.grid.rows(),
-            grid_cols: self.grid.cols(),
-            patch: self.grid.patch(),
-            cameras: self.grid.cameras(),
-            action_dim: self.action_dim,
-            chunk: self.chunk,
-            proprio_dim: self.proprio_dim,
-            action_low: self.action_bounds.as_ref().map(|b| b.0.clone()),
-            action_high: self.action_bounds.as_ref().map(|b| b.1.clone()),
-            gripper_dim: self.gripper_dim,
-        }
-    }
-}
+use crate::vla_config::VlaConfig;
 
 /// The VLA policy.
 #[derive(Module, Debug)]
@@ -173,21 +42,16 @@ pub struct Vla {
     /// `[d, A]` action head.
     pub action_head: Linear,
     #[module(skip)]
-    config: VlaConfig,
+    pub(crate) config: VlaConfig,
     #[module(skip)]
-    tokenizer: Tokenizer,
+    pub(crate) tokenizer: Tokenizer,
 }
-
-/// The callback of [`Vla::step_prepared`]: the visual rows `[L_v · d]` of the step's input
-/// embeddings (row-major, on the host), the width `d`, and the plan it may edit before the first
-/// layer.
-pub type Prepare<'a> = dyn FnMut(&[f32], usize, &mut Plan) -> Result<(), ModelError> + 'a;
 
 /// One control step's observation.
 #[derive(Debug, Clone, Copy)]
 pub struct Observation<'a> {
-    /// One HWC RGB8 buffer per camera, each `image_size()` of the grid.
-    pub frames: &'a [&'a [u8]],
+    /// One frame per camera, each the grid's `image_size()`.
+    pub frames: &'a [Frame<'a>],
     /// Prompt ids (from [`Vla::encode`]).
     pub prompt: &'a [usize],
     /// Proprio values (`proprio_dim` of them), if the policy takes proprio.
@@ -233,6 +97,11 @@ impl Vla {
             config,
             tokenizer,
         }
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> Device {
+        self.bos.val().device()
     }
 
     /// The wrapper configuration.
@@ -406,7 +275,8 @@ impl Vla {
             .forward(hidden.narrow(1, len - chunk, chunk))
     }
 
-    /// One control step under `plan`.
+    /// One control step under `plan`: the embedding, the planned forward (the probe may drop
+    /// tokens before the first layer and after any layer, [`Probe`]) and the action head.
     pub fn step(
         &self,
         obs: &Observation<'_>,
@@ -414,49 +284,8 @@ impl Vla {
         cache: &mut KvCache,
         probe: &mut dyn Probe,
     ) -> Result<StepOutput, ModelError> {
-        self.step_inner(obs, plan, cache, probe, None)
-    }
-
-    /// One control step under `plan`, with `prepare` called between the embedding and the
-    /// backbone: it receives the projected visual rows of this step (rows `1..1 + L_v` of
-    /// [`Vla::embed`]'s output, copied to the host, row-major `[L_v · d]`), the width `d`, and
-    /// the plan, which it may edit before the first layer runs (DivPrune drops from layer 0).
-    pub fn step_prepared(
-        &self,
-        obs: &Observation<'_>,
-        plan: &mut Plan,
-        cache: &mut KvCache,
-        probe: &mut dyn Probe,
-        prepare: &mut Prepare<'_>,
-    ) -> Result<StepOutput, ModelError> {
-        self.step_inner(obs, plan, cache, probe, Some(prepare))
-    }
-
-    fn step_inner(
-        &self,
-        obs: &Observation<'_>,
-        plan: &mut Plan,
-        cache: &mut KvCache,
-        probe: &mut dyn Probe,
-        prepare: Option<&mut Prepare<'_>>,
-    ) -> Result<StepOutput, ModelError> {
         let layout = self.layout(obs.prompt.len());
         let (embeds, embed_flops) = self.embed(obs)?;
-        if let Some(prepare) = prepare {
-            let visual = self.config.grid.num_tokens();
-            let d = self.backbone.config().hidden;
-            let rows = embeds
-                .clone()
-                .narrow(0, 1, visual)
-                .into_data()
-                .try_to_vec::<f32>()
-                .map_err(|e| ModelError::Shape {
-                    what: "visual embeddings",
-                    got: format!("{e:?}"),
-                    expected: "f32 rows".into(),
-                })?;
-            prepare(&rows, d, plan)?;
-        }
         let planned = self
             .backbone
             .forward_planned(embeds, &layout, plan, cache, probe)?;
@@ -469,7 +298,7 @@ impl Vla {
         let mut flops = planned.flops.clone();
         flops.outside +=
             embed_flops + crate::flops::matmul_flops(1, chunk, d, self.config.action_dim);
-        let values = raw.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let values = host(raw, "actions")?;
         let a = self.config.action_dim;
         let actions = values.chunks(a).map(|row| self.unnormalize(row)).collect();
         Ok(StepOutput {
@@ -510,134 +339,14 @@ impl Vla {
                 .collect(),
         }
     }
-
-    /// Saves `config.json` (the backbone, loadable by transformers), `vla.json`,
-    /// `tokenizer.json` and `model.safetensors` into `dir`, each file atomically.
-    pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
-        std::fs::create_dir_all(dir).map_err(|source| ModelError::Io {
-            path: dir.to_owned(),
-            source,
-        })?;
-        let json = |value: &dyn erased_json::Json| value.to_pretty();
-        crate::atomic_write(
-            &dir.join("config.json"),
-            json(&self.backbone.config().to_hf()).as_bytes(),
-        )?;
-        crate::atomic_write(
-            &dir.join("vla.json"),
-            json(&self.config.to_file()).as_bytes(),
-        )?;
-        crate::atomic_write(
-            &dir.join("tokenizer.json"),
-            json(&self.tokenizer).as_bytes(),
-        )?;
-        let mut tensors = llama_tensors(&self.backbone, "model.");
-        tensors.extend(self.wrapper_tensors());
-        write_safetensors(&dir.join("model.safetensors"), &tensors, None)
-    }
-
-    fn wrapper_tensors(&self) -> Vec<NamedTensor> {
-        let host2 = |name: &str, t: Tensor<2>| -> NamedTensor {
-            let dims = t.dims();
-            (
-                name.to_owned(),
-                t.into_data().try_to_vec::<f32>().unwrap_or_default(),
-                dims.to_vec(),
-            )
-        };
-        let host1 = |name: &str, t: Tensor<1>| -> NamedTensor {
-            let dims = t.dims();
-            (
-                name.to_owned(),
-                t.into_data().try_to_vec::<f32>().unwrap_or_default(),
-                dims.to_vec(),
-            )
-        };
-        let mut out = vec![
-            host2("vla.patch_embed.weight", self.patch_embed.weight.val()),
-            host2("vla.visual_pos", self.visual_pos.val()),
-            host2("vla.word_embed", self.word_embed.weight.val()),
-            host2("vla.bos", self.bos.val()),
-            host2("vla.action_queries", self.action_queries.val()),
-            host2("vla.action_head.weight", self.action_head.weight.val()),
-        ];
-        let biases = [
-            ("vla.patch_embed.bias", &self.patch_embed),
-            ("vla.action_head.bias", &self.action_head),
-        ];
-        for (name, l) in biases {
-            if let Some(b) = &l.bias {
-                out.push(host1(name, b.val()));
-            }
-        }
-        if let Some(p) = &self.proprio_proj {
-            out.push(host2("vla.proprio_proj.weight", p.weight.val()));
-            if let Some(b) = &p.bias {
-                out.push(host1("vla.proprio_proj.bias", b.val()));
-            }
-        }
-        out
-    }
-
-    /// Loads a policy saved by [`Vla::save`].
-    pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
-        let backbone_cfg = read_hf_config(dir)?;
-        let vla_path = dir.join("vla.json");
-        let text = std::fs::read_to_string(&vla_path).map_err(|source| ModelError::Io {
-            path: vla_path.clone(),
-            source,
-        })?;
-        let file: VlaFile = serde_json::from_str(&text).map_err(|source| ModelError::Json {
-            path: vla_path.clone(),
-            source,
-        })?;
-        let config = VlaConfig::from_file(&file, &vla_path.display().to_string())?;
-        let tokenizer = Tokenizer::load(&dir.join("tokenizer.json"))?;
-        let tf = TensorFile::open(&dir.join("model.safetensors"))?;
-        let backbone = load_llama_tensors(&tf, "model.", backbone_cfg, device)?;
-        let d = backbone_cfg.hidden;
-        let pv = config.grid.patch_values();
-        let n = config.grid.num_tokens();
-        let linear = |name: &str, d_in: usize, d_out: usize| -> Result<Linear, ModelError> {
-            let w = tf.tensor(&format!("{name}.weight"), [d_in, d_out], device)?;
-            let b = tf.tensor(&format!("{name}.bias"), [d_out], device)?;
-            Ok(linear_from(w, Some(b)))
-        };
-        Ok(Vla {
-            patch_embed: linear("vla.patch_embed", pv, d)?,
-            visual_pos: Param::from_tensor(tf.tensor("vla.visual_pos", [n, d], device)?),
-            word_embed: Embedding {
-                weight: Param::from_tensor(tf.tensor(
-                    "vla.word_embed",
-                    [tokenizer.len(), d],
-                    device,
-                )?),
-            },
-            bos: Param::from_tensor(tf.tensor("vla.bos", [1, d], device)?),
-            proprio_proj: if config.proprio_dim > 0 {
-                Some(linear("vla.proprio_proj", config.proprio_dim, d)?)
-            } else {
-                None
-            },
-            action_queries: Param::from_tensor(tf.tensor(
-                "vla.action_queries",
-                [config.chunk, d],
-                device,
-            )?),
-            action_head: linear("vla.action_head", d, config.action_dim)?,
-            backbone,
-            config,
-            tokenizer,
-        })
-    }
 }
 
-/// Cuts every camera's HWC RGB8 frame into the grid's patches, flattened `(y, x, channel)`
-/// within a patch and scaled to `[-1, 1]`; tokens in camera order, row-major.
+/// Cuts every camera's frame into the grid's patches, flattened `(y, x, channel)` within a
+/// patch and scaled to `[-1, 1]`; tokens in camera order, row-major.
 ///
 /// # Shapes
 /// - returns `L_v · patch²·3` values, token-major
-pub fn patchify(frames: &[&[u8]], grid: &VisualGrid) -> Result<Vec<f32>, ModelError> {
+pub fn patchify(frames: &[Frame<'_>], grid: &VisualGrid) -> Result<Vec<f32>, ModelError> {
     if frames.len() != grid.cameras() {
         return Err(ModelError::Shape {
             what: "frames",
@@ -649,19 +358,19 @@ pub fn patchify(frames: &[&[u8]], grid: &VisualGrid) -> Result<Vec<f32>, ModelEr
     let p = grid.patch();
     let mut out = Vec::with_capacity(grid.num_tokens() * grid.patch_values());
     for frame in frames {
-        if frame.len() != h * w * 3 {
+        if (frame.height(), frame.width()) != (h, w) {
             return Err(ModelError::Shape {
                 what: "frame",
-                got: format!("{} bytes", frame.len()),
-                expected: format!("{h}×{w}×3 = {} bytes", h * w * 3),
+                got: format!("{}×{} pixels", frame.height(), frame.width()),
+                expected: format!("{h}×{w} pixels"),
             });
         }
         for gy in 0..grid.rows() {
             for gx in 0..grid.cols() {
                 for y in 0..p {
-                    let start = ((gy * p + y) * w + gx * p) * 3;
+                    let row = frame.row(gy * p + y);
                     out.extend(
-                        frame[start..start + p * 3]
+                        row[gx * p * 3..(gx + 1) * p * 3]
                             .iter()
                             .map(|&v| v as f32 / 127.5 - 1.0),
                     );
@@ -683,7 +392,7 @@ mod tests {
         let frame: Vec<u8> = (0..2)
             .flat_map(|y| (0..4).flat_map(move |x| [10 * y + x; 3]))
             .collect();
-        let p = patchify(&[&frame], &grid).unwrap();
+        let p = patchify(&[Frame::new(2, 4, &frame).unwrap()], &grid).unwrap();
         let raw: Vec<u8> = p
             .iter()
             .map(|v| ((v + 1.0) * 127.5).round() as u8)
@@ -697,18 +406,7 @@ mod tests {
         };
         assert_eq!(raw[..12], expect([0, 1])[..]);
         assert_eq!(raw[12..], expect([2, 3])[..]);
-        assert!(patchify(&[&frame[1..]], &grid).is_err());
-    }
-}
-
-mod erased_json {
-    /// Pretty JSON of any serialisable value, for the save helpers.
-    pub trait Json {
-        fn to_pretty(&self) -> String;
-    }
-    impl<T: serde::Serialize> Json for T {
-        fn to_pretty(&self) -> String {
-            serde_json::to_string_pretty(self).unwrap_or_default() + "\n"
-        }
+        assert!(patchify(&[Frame::new(4, 2, &frame).unwrap()], &grid).is_err());
+        assert!(patchify(&[], &grid).is_err());
     }
 }

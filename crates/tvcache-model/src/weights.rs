@@ -13,7 +13,9 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::ModelError;
 use crate::config::{HfLlamaConfig, LlamaConfig};
-use crate::llama::{Attention, DecoderLayer, Llama, Mlp, linear_from, norm_from};
+use crate::llama::{Attention, DecoderLayer, Llama, Mlp};
+use crate::nn::{linear_from, norm_from};
+use crate::planned::host;
 
 /// A safetensors file read into memory.
 #[derive(Debug)]
@@ -220,55 +222,53 @@ pub fn load_llama_tensors(
 /// A named host tensor ready to be written: values in row-major order and the shape.
 pub type NamedTensor = (String, Vec<f32>, Vec<usize>);
 
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().unwrap_or_default()
-}
-
 /// The backbone's tensors under HF `LlamaModel` names with `prefix`, linear weights `[out, in]`.
-pub fn llama_tensors(llama: &Llama, prefix: &str) -> Vec<NamedTensor> {
+pub fn llama_tensors(llama: &Llama, prefix: &str) -> Result<Vec<NamedTensor>, ModelError> {
+    let values = |t| host(t, "backbone weights");
     let mut out = Vec::new();
-    let mut linear = |name: String, l: &burn::nn::Linear| {
+    let mut linear = |name: String, l: &burn::nn::Linear| -> Result<(), ModelError> {
         let w = l.weight.val();
         let [d_in, d_out] = w.dims();
         out.push((
             format!("{name}.weight"),
-            host(w.transpose()),
+            host(w.transpose(), "backbone weights")?,
             vec![d_out, d_in],
         ));
         if let Some(b) = &l.bias {
-            out.push((format!("{name}.bias"), host(b.val()), vec![d_out]));
+            out.push((format!("{name}.bias"), values(b.val())?, vec![d_out]));
         }
+        Ok(())
     };
     for (i, layer) in llama.layers.iter().enumerate() {
         let p = format!("{prefix}layers.{i}");
-        linear(format!("{p}.self_attn.q_proj"), &layer.self_attn.q_proj);
-        linear(format!("{p}.self_attn.k_proj"), &layer.self_attn.k_proj);
-        linear(format!("{p}.self_attn.v_proj"), &layer.self_attn.v_proj);
-        linear(format!("{p}.self_attn.o_proj"), &layer.self_attn.o_proj);
-        linear(format!("{p}.mlp.gate_proj"), &layer.mlp.gate_proj);
-        linear(format!("{p}.mlp.up_proj"), &layer.mlp.up_proj);
-        linear(format!("{p}.mlp.down_proj"), &layer.mlp.down_proj);
+        linear(format!("{p}.self_attn.q_proj"), &layer.self_attn.q_proj)?;
+        linear(format!("{p}.self_attn.k_proj"), &layer.self_attn.k_proj)?;
+        linear(format!("{p}.self_attn.v_proj"), &layer.self_attn.v_proj)?;
+        linear(format!("{p}.self_attn.o_proj"), &layer.self_attn.o_proj)?;
+        linear(format!("{p}.mlp.gate_proj"), &layer.mlp.gate_proj)?;
+        linear(format!("{p}.mlp.up_proj"), &layer.mlp.up_proj)?;
+        linear(format!("{p}.mlp.down_proj"), &layer.mlp.down_proj)?;
     }
     let d = llama.config().hidden;
     for (i, layer) in llama.layers.iter().enumerate() {
         let p = format!("{prefix}layers.{i}");
         out.push((
             format!("{p}.input_layernorm.weight"),
-            host(layer.input_layernorm.gamma.val()),
+            values(layer.input_layernorm.gamma.val())?,
             vec![d],
         ));
         out.push((
             format!("{p}.post_attention_layernorm.weight"),
-            host(layer.post_attention_layernorm.gamma.val()),
+            values(layer.post_attention_layernorm.gamma.val())?,
             vec![d],
         ));
     }
     out.push((
         format!("{prefix}norm.weight"),
-        host(llama.norm.gamma.val()),
+        values(llama.norm.gamma.val())?,
         vec![d],
     ));
-    out
+    Ok(out)
 }
 
 /// Writes named f32 tensors to a safetensors file, atomically (temporary file, then rename).
@@ -299,5 +299,5 @@ pub fn write_safetensors(
         name: "<file>".to_owned(),
         reason: e.to_string(),
     })?;
-    crate::atomic_write(path, &data)
+    crate::write_file(path, &data)
 }

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use tvcache_model::flops::exact_layer_flops;
-use tvcache_model::{Device, Init, Llama, LlamaConfig, NoProbe, Tensor, TensorData};
+use tvcache_model::{Device, Init, Llama, LlamaConfig, NoProbe, Tensor, TensorData, llama_tensors};
 use tvcache_types::Plan;
 
 mod common;
@@ -246,26 +246,43 @@ struct NaiveLayer {
 type NaiveCache = BTreeMap<(usize, usize), (Vec<f32>, Vec<f32>)>;
 
 impl Naive {
+    /// The weights as `LlamaModel` names them ([`llama_tensors`]), linear weights turned back to
+    /// `[in][out]`.
     fn new(m: &Llama) -> Self {
-        let layers = m
-            .layers
-            .iter()
+        let tensors: BTreeMap<String, (Vec<f32>, Vec<usize>)> = llama_tensors(m, "")
+            .unwrap()
+            .into_iter()
+            .map(|(name, values, shape)| (name, (values, shape)))
+            .collect();
+        let vector = |name: String| tensors[&name].0.clone();
+        let linear = |name: String| {
+            let (values, shape) = &tensors[&format!("{name}.weight")];
+            let (outputs, inputs) = (shape[0], shape[1]);
+            let mut t = vec![0.0f32; values.len()];
+            for o in 0..outputs {
+                for i in 0..inputs {
+                    t[i * outputs + o] = values[o * inputs + i];
+                }
+            }
+            t
+        };
+        let layers = (0..m.config().layers)
             .map(|l| NaiveLayer {
-                ln1: host(l.input_layernorm.gamma.val()),
-                ln2: host(l.post_attention_layernorm.gamma.val()),
-                q: host(l.self_attn.q_proj.weight.val()),
-                k: host(l.self_attn.k_proj.weight.val()),
-                v: host(l.self_attn.v_proj.weight.val()),
-                o: host(l.self_attn.o_proj.weight.val()),
-                gate: host(l.mlp.gate_proj.weight.val()),
-                up: host(l.mlp.up_proj.weight.val()),
-                down: host(l.mlp.down_proj.weight.val()),
+                ln1: vector(format!("layers.{l}.input_layernorm.weight")),
+                ln2: vector(format!("layers.{l}.post_attention_layernorm.weight")),
+                q: linear(format!("layers.{l}.self_attn.q_proj")),
+                k: linear(format!("layers.{l}.self_attn.k_proj")),
+                v: linear(format!("layers.{l}.self_attn.v_proj")),
+                o: linear(format!("layers.{l}.self_attn.o_proj")),
+                gate: linear(format!("layers.{l}.mlp.gate_proj")),
+                up: linear(format!("layers.{l}.mlp.up_proj")),
+                down: linear(format!("layers.{l}.mlp.down_proj")),
             })
             .collect();
         Naive {
             cfg: *m.config(),
             layers,
-            norm: host(m.norm.gamma.val()),
+            norm: vector("norm.weight".into()),
         }
     }
 

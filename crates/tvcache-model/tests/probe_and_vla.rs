@@ -2,11 +2,11 @@
 
 #![allow(clippy::unwrap_used)]
 
+use ndarray::ArrayView2;
 use tvcache_model::{
-    CaptureRequest, Device, Init, LayerAttention, Llama, ModelError, NoProbe, Observation, Probe,
-    Tensor, TensorData, Vla,
+    Device, Init, Llama, ModelError, NoProbe, Observation, Probe, Tensor, TensorData, Vla,
 };
-use tvcache_types::Plan;
+use tvcache_types::{CaptureRequest, Frame, LayerAttention, Plan};
 
 mod common;
 
@@ -197,7 +197,7 @@ fn frames(seed: u8) -> Vec<Vec<u8>> {
 fn vla_step_save_and_load_round_trip() {
     let v = vla();
     let f = frames(1);
-    let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+    let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
     let prompt = v.encode("push the block");
     let obs = Observation {
         frames: &refs,
@@ -241,7 +241,7 @@ fn vla_step_save_and_load_round_trip() {
 fn vla_rejects_bad_observations() {
     let v = vla();
     let f = frames(1);
-    let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+    let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
     let prompt = v.encode("push the block");
     let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
     let mut plan = Plan::compute_all(4, 12);
@@ -276,11 +276,40 @@ fn unnormalize_by_hand() {
     assert_eq!(vla().unnormalize(&[0.0, 1.0, -1.0]), vec![0.0, 2.0, 10.0]);
 }
 
+/// Sees the visual input embeddings before the first layer and drops `drop` from layer 0.
+struct BeforeBackbone {
+    seen: Vec<f32>,
+    drop: Vec<usize>,
+}
+
+impl Probe for BeforeBackbone {
+    fn reads_embeddings(&self) -> bool {
+        true
+    }
+    fn before_backbone(
+        &mut self,
+        visual: ArrayView2<'_, f32>,
+        plan: &mut Plan,
+    ) -> Result<(), ModelError> {
+        self.seen = visual.iter().copied().collect();
+        for &j in &self.drop {
+            plan.set_drop_from(j, 0)?;
+        }
+        Ok(())
+    }
+    fn request(&self, _layer: usize) -> CaptureRequest {
+        CaptureRequest::NONE
+    }
+    fn after_layer(&mut self, _: usize, _: LayerAttention, _: &mut Plan) -> Result<(), ModelError> {
+        Ok(())
+    }
+}
+
 #[test]
-fn step_prepared_sees_the_visual_rows_and_its_drops_equal_planned_ones() {
+fn a_probe_before_the_backbone_sees_the_visual_rows_and_its_drops_equal_planned_ones() {
     let v = vla();
     let f = frames(3);
-    let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+    let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
     let prompt = v.encode("push the block");
     let obs = Observation {
         frames: &refs,
@@ -288,28 +317,15 @@ fn step_prepared_sees_the_visual_rows_and_its_drops_equal_planned_ones() {
         proprio: Some(&[0.1, -0.2]),
     };
     let (embeds, _) = v.embed(&obs).unwrap();
-    let d = v.backbone.config().hidden;
     let expected = host(embeds.narrow(0, 1, 12));
-    let mut seen = Vec::new();
+    let mut probe = BeforeBackbone {
+        seen: Vec::new(),
+        drop: vec![0, 5, 11],
+    };
     let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
     let mut plan = Plan::compute_all(4, 12);
-    let hooked = v
-        .step_prepared(
-            &obs,
-            &mut plan,
-            &mut cache,
-            &mut NoProbe,
-            &mut |rows: &[f32], width: usize, plan: &mut Plan| {
-                seen = rows.to_vec();
-                assert_eq!(width, d);
-                for j in [0, 5, 11] {
-                    plan.set_drop_from(j, 0)?;
-                }
-                Ok(())
-            },
-        )
-        .unwrap();
-    assert_eq!(seen, expected, "rows 1..1+L_v of embed");
+    let hooked = v.step(&obs, &mut plan, &mut cache, &mut probe).unwrap();
+    assert_eq!(probe.seen, expected, "rows 1..1+L_v of embed");
     let mut ahead = Plan::compute_all(4, 12);
     for j in [0, 5, 11] {
         ahead.set_drop_from(j, 0).unwrap();

@@ -5,6 +5,7 @@
 mod common;
 
 use tvcache_model::{Batch, Device, NoProbe, Observation, OptimSettings, Trainer, Vla, patchify};
+use tvcache_types::Frame;
 use tvcache_types::Plan;
 
 const PROMPTS: [&str; 2] = ["push the block", "open the door"];
@@ -35,7 +36,7 @@ fn batch(model: &Vla, samples: &[u8]) -> Batch {
     };
     for &s in samples {
         let f = frames(s);
-        let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+        let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
         b.patches.extend(patchify(&refs, &grid).unwrap());
         b.prompts.extend(model.encode(PROMPTS[usize::from(s % 2)]));
         if let Some(p) = b.proprio.as_mut() {
@@ -95,7 +96,7 @@ fn batched_forward_equals_the_inference_step() {
         .unwrap();
     for (i, &s) in samples.iter().enumerate() {
         let f = frames(s);
-        let refs: Vec<&[u8]> = f.iter().map(Vec::as_slice).collect();
+        let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
         let prompt = model.encode(PROMPTS[usize::from(s % 2)]);
         let proprio = [f32::from(s) * 0.1, -0.2];
         let obs = Observation {

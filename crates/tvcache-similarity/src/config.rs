@@ -1,6 +1,6 @@
-use tvcache_types::{Retention, VisualGrid};
+use tvcache_types::{Frame, Retention, VisualGrid};
 
-use crate::{Frame, SimilarityError, StaticTokens, patch_similarity, select_static};
+use crate::{SimilarityError, StaticTokens, patch_similarity, select_static};
 
 /// The two parameters of eq. (1)'s similarity test.
 #[derive(Debug, Clone, Copy, PartialEq)]

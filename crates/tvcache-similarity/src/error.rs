@@ -4,16 +4,6 @@ use tvcache_types::TypesError;
 /// Why patch similarity or the static set could not be computed.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum SimilarityError {
-    /// A pixel buffer whose length is not `height · width · 3`.
-    #[error("pixel buffer holds {len} bytes, expected height {height} × width {width} × 3")]
-    PixelBuffer {
-        /// Declared frame height in pixels.
-        height: usize,
-        /// Declared frame width in pixels.
-        width: usize,
-        /// Length of the buffer that was passed.
-        len: usize,
-    },
     /// A different number of frames than the grid has cameras.
     #[error("{which} frames: got {frames} frames for a grid of {cameras} cameras")]
     CameraCount {

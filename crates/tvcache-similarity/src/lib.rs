@@ -2,7 +2,7 @@
 //! (paper §III-B, eq. 1).
 //!
 //! The comparison works on raw camera pixels, before the vision encoder, exactly as VLA-Cache's
-//! public code does: each 8-bit RGB frame is cut into the square patches of a
+//! public code does: each 8-bit RGB frame ([`tvcache_types::Frame`]) is cut into the square patches of a
 //! [`tvcache_types::VisualGrid`], every patch is flattened to its `patch² · 3` values, and the
 //! same patch of the previous frame is compared by cosine similarity with an additive `ε`
 //! ([`patch_similarity`]). The patches at or above the threshold `τ`, most similar first, are cut
@@ -17,12 +17,10 @@
 
 mod config;
 mod error;
-mod frame;
 mod patch_similarity;
 mod static_tokens;
 
 pub use config::SimilarityConfig;
 pub use error::SimilarityError;
-pub use frame::Frame;
 pub use patch_similarity::patch_similarity;
 pub use static_tokens::{StaticTokens, select_static};

@@ -1,6 +1,6 @@
-use tvcache_types::VisualGrid;
+use tvcache_types::{Frame, VisualGrid};
 
-use crate::{Frame, SimilarityError};
+use crate::SimilarityError;
 
 /// Longest run of bytes summed in `u32` before it is folded into the `u64` totals:
 /// `65536 · 255² < 2³²`, so the narrow sums never overflow. Every patch row of a real frame is far

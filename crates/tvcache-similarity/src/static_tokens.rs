@@ -3,13 +3,16 @@ use tvcache_types::TokenSet;
 use crate::SimilarityError;
 
 /// The static candidate set `P_static` of eq. (1), in two views of the same tokens.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct StaticTokens {
     /// Members by similarity, highest first, ties by lower token index: the reuse priority (the
     /// most static tokens are the safest to reuse at the shallowest layers).
     pub ordered: Vec<usize>,
     /// The same members as a set over the `L_v` tokens.
     pub set: TokenSet,
+    /// The similarity of every visual token that the members were chosen by, in token order
+    /// (kept so reports and pictures can tell a changed patch from one over the budget).
+    pub similarity: Vec<f32>,
 }
 
 /// `P_static = Top-k({p_j^t | Sim(p_j^t, p_j^{t−1}) ≥ τ})`  (paper §III-B, eq. 1).
@@ -39,7 +42,11 @@ pub fn select_static(
     }
     ordered.sort_unstable_by(rank);
     let set = TokenSet::from_indices(similarity.len(), ordered.iter().copied())?;
-    Ok(StaticTokens { ordered, set })
+    Ok(StaticTokens {
+        ordered,
+        set,
+        similarity: similarity.to_vec(),
+    })
 }
 
 #[cfg(test)]

@@ -3,6 +3,16 @@ use thiserror::Error;
 /// Why a value of this crate could not be built.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum TypesError {
+    /// A pixel buffer whose length is not `height · width · 3`.
+    #[error("pixel buffer holds {len} bytes, expected height {height} × width {width} × 3")]
+    PixelBuffer {
+        /// Declared frame height in pixels.
+        height: usize,
+        /// Declared frame width in pixels.
+        width: usize,
+        /// Length of the buffer that was passed.
+        len: usize,
+    },
     /// A retention ratio outside `(0, 1]` (or not a number).
     #[error("retention ratio {value} is outside (0, 1]")]
     Retention {

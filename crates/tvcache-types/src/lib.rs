@@ -4,11 +4,15 @@
 //! the burn model never depend on each other; they meet here. Everything in this crate is plain
 //! data with validating constructors, so a value that exists is a value that is valid:
 //!
+//! - [`Frame`]: one borrowed 8-bit RGB camera image, as every crate takes frames.
 //! - [`VisualGrid`]: how camera frames are cut into square patches (paper §III-B).
 //! - [`TokenLayout`]: where BOS, visual, text, proprio and action tokens sit in a sequence.
 //! - [`Retention`]: a token-retention ratio `r ∈ (0, 1]` and the budgets derived from it.
 //! - [`TokenSet`]: a sorted set of visual-token indices.
 //! - [`TextVisionAttention`]: a read-only `[heads, text, vision]` attention block `C_l` (§III-C).
+//! - [`CaptureRequest`], [`LayerAttention`], [`Capture`]: what a forward pass is asked to copy of
+//!   its attention, what it copied at one layer, and at every layer of a step; the model fills
+//!   them and the methods read them.
 //! - [`Plan`]: the fate of every visual token at every layer (compute, reuse or drop), the
 //!   contract between the methods that decide and the model that executes.
 //! - [`entropy`]: the Shannon entropy of attention rows used by eqs. (2) and (3).
@@ -16,8 +20,10 @@
 #![deny(missing_docs)]
 
 mod attention;
+mod capture;
 pub mod entropy;
 mod error;
+mod frame;
 mod grid;
 mod layout;
 mod plan;
@@ -26,7 +32,9 @@ pub mod stats;
 mod token_set;
 
 pub use attention::TextVisionAttention;
+pub use capture::{Capture, CaptureRequest, LayerAttention};
 pub use error::TypesError;
+pub use frame::Frame;
 pub use grid::VisualGrid;
 pub use layout::TokenLayout;
 pub use plan::{Fate, Plan};

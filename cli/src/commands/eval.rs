@@ -1,0 +1,367 @@
+//! `tvcache eval`: what a policy has learned, measured on episodes (with every token computed).
+//!
+//! - **Action error**: the mean absolute error, in robot units over every action dimension,
+//!   of the first action of each predicted chunk against the expert's action at that frame, per
+//!   task and overall, beside the best constant predictor's: the per-task mean action of the
+//!   evaluated episodes themselves (an oracle constant, so the bar is not lowered by a shift
+//!   between training and evaluation data).
+//! - **Instruction sensitivity**: the same frames with the next task's instruction (tasks in
+//!   dataset order, cyclically): how far the predicted actions move, and the action error then.
+//! - **Attention structure**: per layer and head, the text→vision entropy `H_l^(n)` of paper
+//!   §III-C (mean over text rows and over every step of every episode) against the uniform
+//!   maximum `ln L_v`, and the layers TVCache selects for reuse on these episodes.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use ndarray::Array3;
+use serde::{Deserialize, Serialize};
+use tvcache_heads::{ScoreWeights, score_heads};
+use tvcache_methods::Method;
+use tvcache_methods::RouterConfig;
+use tvcache_runtime::PolicySession;
+use tvcache_types::{Capture, CaptureRequest, Retention, TextVisionAttention};
+
+use crate::replay::{ReplayArgs, Session, frames, observation, query_frames};
+use crate::util::files::write_file;
+
+/// Arguments of `eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    replay: ReplayArgs,
+    /// Retention at which TVCache's reuse layers are counted.
+    #[arg(long, default_value_t = 0.5)]
+    retention: f64,
+    /// Write the report as Markdown here (atomically).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the report as JSON instead of Markdown.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One task's action errors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskErrors {
+    /// Task name.
+    pub task: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Frames judged.
+    pub frames: usize,
+    /// The policy's mean absolute action error.
+    pub policy: f64,
+    /// The per-task mean action's.
+    pub constant: f64,
+    /// With the next task's instruction: the mean absolute change of the predicted action.
+    pub swap_change: f64,
+    /// With the next task's instruction: the action error.
+    pub swap_error: f64,
+}
+
+/// The whole report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyReport {
+    /// Model directory as given.
+    pub model: String,
+    /// Dataset as given.
+    pub episodes: String,
+    /// Per task, then `overall`.
+    pub tasks: Vec<TaskErrors>,
+    /// `[layer][head]` mean text→vision entropy in nats.
+    pub entropy: Vec<Vec<f64>>,
+    /// `ln L_v`.
+    pub max_entropy: f64,
+    /// Retention of the TVCache replay.
+    pub retention: f64,
+    /// Per layer: the fraction of TVCache's queries that chose it as a reuse layer.
+    pub reuse_layer_share: Vec<f64>,
+}
+
+/// Per layer and head, the text→vision entropy summed over the evaluated queries.
+struct EntropySums {
+    sums: Vec<Vec<f64>>,
+    steps: usize,
+}
+
+impl EntropySums {
+    /// Adds the entropies of every head of every layer of one query's capture.
+    fn add(&mut self, capture: &Capture) -> Result<()> {
+        for (sums, attention) in self.sums.iter_mut().zip(capture.layers()) {
+            if let Some(block) = &attention.per_head {
+                for (sum, h) in sums.iter_mut().zip(entropies(block)?) {
+                    *sum += h;
+                }
+            }
+        }
+        self.steps += 1;
+        Ok(())
+    }
+}
+
+/// The first action of a chunk.
+fn first_action(chunk: Vec<Vec<f32>>) -> Vec<f32> {
+    chunk.into_iter().next().unwrap_or_default()
+}
+
+/// `H_l^(n)` of every head of one captured block (paper §III-C, via [`score_heads`]).
+fn entropies(block: &Array3<f32>) -> Result<Vec<f64>> {
+    let c = TextVisionAttention::new(block.view())?;
+    Ok(score_heads(&c, ScoreWeights::default())?
+        .iter()
+        .map(|s| f64::from(s.entropy))
+        .collect())
+}
+
+/// Mean absolute difference over all dimensions.
+fn mae(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().max(1) as f64;
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| f64::from((x - y).abs()))
+        .sum::<f64>()
+        / n
+}
+
+/// Runs the subcommand.
+pub fn run(args: &EvalArgs) -> Result<()> {
+    let retention = Retention::new(args.retention)
+        .with_context(|| format!("--retention: {}", args.retention))?;
+    let session = Session::open(&args.replay)?;
+    let report = evaluate(&session, retention)?;
+    let text = if args.json {
+        serde_json::to_string_pretty(&report)? + "\n"
+    } else {
+        markdown(&report)
+    };
+    match &args.out {
+        Some(path) => write_file(path, text.as_bytes())?,
+        None => print!("{text}"),
+    }
+    Ok(())
+}
+
+/// Builds the report.
+pub fn evaluate(session: &Session, retention: Retention) -> Result<PolicyReport> {
+    let model = &session.model;
+    let cfg = model.config();
+    let layers = model.backbone.config().layers;
+    let heads = model.backbone.config().heads;
+    let visual = cfg.grid.num_tokens();
+    let ds = &session.dataset;
+    let tasks = ds.tasks();
+    if tasks.is_empty() {
+        bail!("{}: no episodes", ds.root.display());
+    }
+    let mut entropy = EntropySums {
+        sums: vec![vec![0.0; heads]; layers],
+        steps: 0,
+    };
+    let bar = crate::util::progress::bar(session.queries() as u64 * 2, "evaluating");
+    let mut rows: Vec<TaskErrors> = Vec::new();
+    // Every token computed: the full-token method, capturing every head's text→vision block at
+    // every layer for the entropies; the swapped instruction without capture.
+    let vanilla = |capture| -> Result<PolicySession> {
+        let s = PolicySession::new(
+            std::sync::Arc::clone(model),
+            Method::Vanilla,
+            &RouterConfig::default(),
+            Retention::FULL,
+        )?;
+        Ok(s.with_capture(capture))
+    };
+    let mut own_session = vanilla(CaptureRequest {
+        per_head: true,
+        ..CaptureRequest::NONE
+    })?;
+    let mut swap_session = vanilla(CaptureRequest::NONE)?;
+    for (ti, (task, idx)) in tasks.iter().enumerate() {
+        let other = &ds.episodes[tasks[(ti + 1) % tasks.len()].1[0]].instruction;
+        let a = cfg.action_dim;
+        let mut mean = vec![0.0f64; a];
+        let mut count = 0usize;
+        for &i in idx {
+            for row in &ds.episodes[i].actions {
+                for (m, &v) in mean.iter_mut().zip(row) {
+                    *m += f64::from(v);
+                }
+                count += 1;
+            }
+        }
+        let constant: Vec<f32> = mean.iter().map(|m| (m / count as f64) as f32).collect();
+        let mut e = TaskErrors {
+            task: task.clone(),
+            episodes: idx.len(),
+            frames: 0,
+            policy: 0.0,
+            constant: 0.0,
+            swap_change: 0.0,
+            swap_error: 0.0,
+        };
+        for &i in idx {
+            let ep = &ds.episodes[i];
+            for t in 0..ep.len() {
+                let pixels = query_frames(ep, t, model)?;
+                let frames = frames(&pixels, model)?;
+                let obs = observation(ep, t, &frames, model);
+                // Each frame on its own, as a first step: nothing is carried between queries.
+                own_session.reset();
+                let mine = first_action(own_session.step(&obs)?.actions);
+                if let Some(capture) = own_session.capture() {
+                    entropy.add(capture)?;
+                }
+                bar.inc(1);
+                swap_session.reset();
+                let theirs = first_action(
+                    swap_session
+                        .step(&tvcache_runtime::Observation {
+                            instruction: other,
+                            ..obs
+                        })?
+                        .actions,
+                );
+                bar.inc(1);
+                let expert = &ep.actions[t];
+                e.frames += 1;
+                e.policy += mae(&mine, expert);
+                e.constant += mae(&constant, expert);
+                e.swap_change += mae(&theirs, &mine);
+                e.swap_error += mae(&theirs, expert);
+            }
+        }
+        rows.push(e);
+    }
+    bar.finish_and_clear();
+    let mut overall = TaskErrors {
+        task: "overall".into(),
+        episodes: 0,
+        frames: 0,
+        policy: 0.0,
+        constant: 0.0,
+        swap_change: 0.0,
+        swap_error: 0.0,
+    };
+    for r in &mut rows {
+        overall.episodes += r.episodes;
+        overall.frames += r.frames;
+        overall.policy += r.policy;
+        overall.constant += r.constant;
+        overall.swap_change += r.swap_change;
+        overall.swap_error += r.swap_error;
+        let n = r.frames.max(1) as f64;
+        r.policy /= n;
+        r.constant /= n;
+        r.swap_change /= n;
+        r.swap_error /= n;
+    }
+    let n = overall.frames.max(1) as f64;
+    overall.policy /= n;
+    overall.constant /= n;
+    overall.swap_change /= n;
+    overall.swap_error /= n;
+    rows.push(overall);
+
+    let steps = entropy.steps.max(1) as f64;
+    let entropy = entropy
+        .sums
+        .iter()
+        .map(|l| l.iter().map(|s| s / steps).collect())
+        .collect();
+
+    let records = session.replay(Method::TvCache, retention, None, || {})?;
+    let mut chosen = vec![0usize; layers];
+    let mut queries = 0usize;
+    for step in records.iter().flat_map(|r| &r.steps) {
+        queries += 1;
+        for &l in &step.reuse_layers {
+            if let Some(c) = chosen.get_mut(l) {
+                *c += 1;
+            }
+        }
+    }
+    Ok(PolicyReport {
+        model: session.config.model.clone(),
+        episodes: session.config.episodes.clone(),
+        tasks: rows,
+        entropy,
+        max_entropy: (visual as f64).ln(),
+        retention: retention.get(),
+        reuse_layer_share: chosen
+            .iter()
+            .map(|&c| c as f64 / queries.max(1) as f64)
+            .collect(),
+    })
+}
+
+/// The report as Markdown.
+pub fn markdown(r: &PolicyReport) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "<!-- generated by `cargo xtask reproduce` (or `tvcache eval`), do not edit -->\n"
+    );
+    let _ = writeln!(s, "# Policy evaluation\n");
+    let _ = writeln!(
+        s,
+        "Model `{}`, episodes `{}`, every token computed.\n",
+        r.model, r.episodes
+    );
+    let _ = writeln!(s, "## Action error against the expert\n");
+    let _ = writeln!(
+        s,
+        "Mean absolute error of the first action of each chunk, robot units, every dimension. \
+         Constant: the per-task mean action of these episodes. Swapped: the same frames with \
+         the next task's instruction.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| task | episodes | frames | policy | constant | policy / constant | swapped: change | swapped: error |"
+    );
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|");
+    for t in &r.tasks {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.4} |",
+            t.task,
+            t.episodes,
+            t.frames,
+            t.policy,
+            t.constant,
+            t.policy / t.constant.max(1e-12),
+            t.swap_change,
+            t.swap_error
+        );
+    }
+    let _ = writeln!(s, "\n## Text→vision attention entropy per layer and head\n");
+    let _ = writeln!(
+        s,
+        "`H_l^(n)` in nats (paper §III-C), mean over text rows and every step; the uniform \
+         maximum is ln L_v = {:.3}. Last column: the share of TVCache's queries at retention \
+         {} that chose the layer for reuse.\n",
+        r.max_entropy, r.retention
+    );
+    let heads = r.entropy.first().map_or(0, Vec::len);
+    let _ = write!(s, "| layer |");
+    for h in 0..heads {
+        let _ = write!(s, " h{h} |");
+    }
+    let _ = writeln!(s, " mean | mean / ln L_v | reuse share |");
+    let _ = writeln!(s, "|---:|{}---:|---:|---:|", "---:|".repeat(heads));
+    for (l, row) in r.entropy.iter().enumerate() {
+        let _ = write!(s, "| {l} |");
+        for h in row {
+            let _ = write!(s, " {h:.3} |");
+        }
+        let mean = row.iter().sum::<f64>() / row.len().max(1) as f64;
+        let _ = writeln!(
+            s,
+            " {mean:.3} | {:.3} | {:.2} |",
+            mean / r.max_entropy,
+            r.reuse_layer_share.get(l).copied().unwrap_or(0.0)
+        );
+    }
+    s
+}

@@ -1,0 +1,259 @@
+//! The figures of one replay of a dataset: deterministic ones per task and overall, timing ones
+//! over every query after the warm-up.
+
+use serde::{Deserialize, Deserializer, Serialize};
+use tvcache_types::stats::{mean, quantile};
+
+use crate::replay::{EpisodeRecord, StepRecord};
+
+/// The paper's latency protocol excludes the first 10 queries as warm-up (§IV-A).
+pub const WARMUP_QUERIES: usize = 10;
+
+/// Deterministic and timing figures, per task and overall.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// One row per task, in dataset order.
+    pub tasks: Vec<TaskSummary>,
+    /// All episodes together.
+    pub overall: TaskSummary,
+    /// Latency, over every query after the warm-up.
+    pub timing: Timing,
+}
+
+/// The deterministic figures of a group of episodes.
+#[derive(Debug, Serialize, Deserialize, Clone, PartialEq)]
+pub struct TaskSummary {
+    /// Task name (`overall` for all).
+    pub task: String,
+    /// Episodes.
+    pub episodes: usize,
+    /// Queries.
+    pub queries: usize,
+    /// Success proxy, % (mean over episodes of the share of executed actions matching the expert).
+    pub success_proxy: f64,
+    /// Fidelity, % (the same against the full-token model).
+    pub fidelity: f64,
+    /// Mean range-normalised L1 error to the expert.
+    pub l1_expert: f64,
+    /// Mean range-normalised L1 error to the full-token model.
+    pub l1_full: f64,
+    /// Measured mean fraction of visual tokens computed per layer.
+    pub effective_retention: f64,
+    /// Mean exact FLOPs per query, G.
+    pub gflops: f64,
+    /// Mean FLOPs per query under the papers' convention, G.
+    pub gflops_convention: f64,
+    /// Mean |P_reuse| per query.
+    pub mean_reuse: f64,
+    /// Reuses the cache refused, in all.
+    pub forced: usize,
+}
+
+/// Latency figures (ms) and the control frequency. With no query after the warm-up they are
+/// not numbers, written `null` in JSON and read back as NaN.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Timing {
+    /// Queries measured (after the warm-up).
+    pub measured: usize,
+    /// End-to-end latency (routing + model): mean, p50, p95.
+    #[serde(deserialize_with = "numbers")]
+    pub latency_ms: [f64; 3],
+    /// Model-only latency: mean, p50, p95.
+    #[serde(deserialize_with = "numbers")]
+    pub model_ms: [f64; 3],
+    /// Control frequency 1 / mean end-to-end latency, Hz.
+    #[serde(deserialize_with = "number")]
+    pub control_hz: f64,
+    /// Mean routing cost by component: patch similarity, head filtering, token selection,
+    /// reuse-layer selection, bookkeeping, total.
+    #[serde(deserialize_with = "numbers")]
+    pub routing_ms: [f64; 6],
+}
+
+/// A number, or NaN for the `null` serde_json writes for one.
+fn number<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// `N` numbers, each possibly `null` (NaN).
+fn numbers<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
+    let values = Vec::<Option<f64>>::deserialize(d)?;
+    let n = values.len();
+    let values: Vec<f64> = values.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect();
+    values
+        .try_into()
+        .map_err(|_| serde::de::Error::invalid_length(n, &format!("{N} numbers").as_str()))
+}
+
+/// The deterministic figures of `episodes`, labelled `task`.
+pub fn summarize(task: &str, episodes: &[&EpisodeRecord]) -> TaskSummary {
+    let steps: Vec<_> = episodes.iter().flat_map(|e| &e.steps).collect();
+    let rate = |f: &dyn Fn(&StepRecord) -> usize| -> f64 {
+        let per_ep: Vec<f64> = episodes
+            .iter()
+            .map(|e| {
+                let n: usize = e.steps.iter().map(|s| s.executed).sum();
+                let m: usize = e.steps.iter().map(f).sum();
+                if n == 0 {
+                    0.0
+                } else {
+                    100.0 * m as f64 / n as f64
+                }
+            })
+            .collect();
+        mean(&per_ep).unwrap_or(0.0)
+    };
+    let executed: usize = steps.iter().map(|s| s.executed).sum::<usize>().max(1);
+    let per_step = |f: &dyn Fn(&StepRecord) -> f64| {
+        mean(&steps.iter().map(|s| f(s)).collect::<Vec<_>>()).unwrap_or(0.0)
+    };
+    TaskSummary {
+        task: task.to_owned(),
+        episodes: episodes.len(),
+        queries: steps.len(),
+        success_proxy: rate(&|s| s.match_expert),
+        fidelity: rate(&|s| s.match_full),
+        l1_expert: steps.iter().map(|s| s.l1_expert).sum::<f64>() / executed as f64,
+        l1_full: steps.iter().map(|s| s.l1_full).sum::<f64>() / executed as f64,
+        effective_retention: per_step(&|s| s.effective_retention),
+        gflops: per_step(&|s| s.flops as f64 / 1e9),
+        gflops_convention: per_step(&|s| s.flops_convention / 1e9),
+        mean_reuse: per_step(&|s| s.sets.p_reuse as f64),
+        forced: steps.iter().map(|s| s.forced).sum(),
+    }
+}
+
+/// Latency and routing cost over every query of `episodes` after the first [`WARMUP_QUERIES`].
+pub fn timing(episodes: &[EpisodeRecord]) -> Timing {
+    let steps: Vec<_> = episodes
+        .iter()
+        .flat_map(|e| &e.steps)
+        .skip(WARMUP_QUERIES)
+        .collect();
+    let e2e: Vec<f64> = steps
+        .iter()
+        .map(|s| s.model_ms + s.routing_ms.total)
+        .collect();
+    let model: Vec<f64> = steps.iter().map(|s| s.model_ms).collect();
+    let three = |v: &[f64]| -> [f64; 3] {
+        [
+            mean(v).unwrap_or(f64::NAN),
+            quantile(v, 0.5).unwrap_or(f64::NAN),
+            quantile(v, 0.95).unwrap_or(f64::NAN),
+        ]
+    };
+    let mut routing = [0.0; 6];
+    for (i, r) in routing.iter_mut().enumerate() {
+        *r = mean(
+            &steps
+                .iter()
+                .map(|s| s.routing_ms.in_order()[i])
+                .collect::<Vec<_>>(),
+        )
+        .unwrap_or(f64::NAN);
+    }
+    let latency = three(&e2e);
+    Timing {
+        measured: steps.len(),
+        latency_ms: latency,
+        model_ms: three(&model),
+        control_hz: 1e3 / latency[0],
+        routing_ms: routing,
+    }
+}
+
+/// Per layer, the mean over every query of `episodes` of `count(step, layer)` as a fraction of
+/// the visual tokens: with [`StepRecord::reused_per_layer`] (or the dropped counts) the schedule
+/// a method actually ran.
+pub fn per_layer_share(
+    episodes: &[EpisodeRecord],
+    visual_tokens: usize,
+    count: fn(&StepRecord) -> &[usize],
+) -> Vec<f64> {
+    let steps: Vec<&StepRecord> = episodes.iter().flat_map(|e| &e.steps).collect();
+    let layers = steps.first().map_or(0, |s| count(s).len());
+    let denom = (steps.len() * visual_tokens).max(1) as f64;
+    (0..layers)
+        .map(|l| {
+            let sum: usize = steps
+                .iter()
+                .map(|s| count(s).get(l).copied().unwrap_or(0))
+                .sum();
+            sum as f64 / denom
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::record::{RoutingMs, SetSizes};
+
+    fn step(executed: usize, match_expert: usize, reused: Vec<usize>) -> StepRecord {
+        StepRecord {
+            t: 0,
+            model_ms: 1.0,
+            routing_ms: RoutingMs::default(),
+            flops: 2_000_000_000,
+            flops_convention: 1e9,
+            effective_retention: 0.5,
+            sets: SetSizes {
+                p_static: 4,
+                p_task: 1,
+                p_reuse: 3,
+            },
+            reuse_layers: vec![],
+            dropped_per_layer: vec![0; reused.len()],
+            reused_per_layer: reused,
+            forced: 0,
+            executed,
+            match_expert,
+            match_full: executed,
+            l1_expert: 0.0,
+            l1_full: 0.0,
+        }
+    }
+
+    fn episode(steps: Vec<StepRecord>) -> EpisodeRecord {
+        EpisodeRecord {
+            dir: "ep".into(),
+            task: "t".into(),
+            steps,
+        }
+    }
+
+    fn check(episodes: &[EpisodeRecord], success: f64, reuse: &[f64]) {
+        let refs: Vec<&EpisodeRecord> = episodes.iter().collect();
+        let s = summarize("t", &refs);
+        assert_eq!(s.success_proxy, success, "success proxy");
+        let share = per_layer_share(episodes, 4, |s| &s.reused_per_layer);
+        assert_eq!(share, reuse, "reuse per layer");
+        let none = per_layer_share(episodes, 4, |s| &s.dropped_per_layer);
+        assert!(none.iter().all(|&x| x == 0.0), "{none:?}");
+    }
+
+    #[test]
+    fn figures_by_hand() {
+        // Episode 1: 2 of 4 executed actions match (50 %); episode 2: 1 of 1 (100 %); every
+        // episode weighs the same: 75 %. Reuse over 4 tokens: layer 0 (0 + 2 + 4)/(3·4) = 0.5,
+        // layer 1 (4 + 4 + 4)/12 = 1.
+        let eps = [
+            episode(vec![step(2, 1, vec![0, 4]), step(2, 1, vec![2, 4])]),
+            episode(vec![step(1, 1, vec![4, 4])]),
+        ];
+        check(&eps, 75.0, &[0.5, 1.0]);
+        check(&[episode(vec![])], 0.0, &[]);
+    }
+
+    #[test]
+    fn timing_without_measured_queries_round_trips_as_nan() {
+        let t = timing(&[episode(vec![step(1, 1, vec![])])]);
+        assert_eq!(t.measured, 0);
+        let text = serde_json::to_string(&t).unwrap_or_default();
+        assert!(text.contains("null"), "{text}");
+        let back: Timing = serde_json::from_str(&text).expect("reads back");
+        assert!(back.latency_ms[0].is_nan() && back.control_hz.is_nan());
+        let bad = text.replace("\"model_ms\":[null,null,null]", "\"model_ms\":[1.0]");
+        assert!(serde_json::from_str::<Timing>(&bad).is_err(), "{bad}");
+    }
+}

@@ -1,0 +1,501 @@
+//! The result tables of a sweep, laid out like the paper's (Table I, the ablation table, the
+//! runtime-overhead table), from the finished cells.
+//!
+//! Deterministic figures (success proxies, fidelity, L1 errors, effective retention, FLOPs) and
+//! timing figures (latency, control frequency, routing cost) go to separate tables, so the
+//! deterministic files can be checked byte for byte: every timing table's name ends in
+//! `_timing`. Ratios are against the Vanilla cell (when the results hold one), deltas in the
+//! ablation against VLA-Cache at the same retention.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use tvcache_methods::Method;
+
+use crate::export::{self, Table};
+use crate::report::results::Entry;
+use crate::report::summary::{TaskSummary, WARMUP_QUERIES};
+
+/// Writes every table in every format into `dir`; `entries` may come in any order.
+pub fn write(dir: &Path, entries: &[Entry]) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut written = Vec::new();
+    for table in build(entries) {
+        written.extend(export::write_formats(dir, &table)?);
+    }
+    Ok(written)
+}
+
+/// The four tables: `main`, `main_timing`, `ablation`, `routing_timing`.
+pub fn build(entries: &[Entry]) -> Vec<Table> {
+    let mut sorted: Vec<&Entry> = entries.iter().collect();
+    sorted.sort_by(|a, b| a.cell.grid_order(&b.cell));
+    vec![
+        main(&sorted),
+        main_timing(&sorted),
+        ablation(&sorted),
+        routing_timing(&sorted),
+    ]
+}
+
+/// `x` with `decimals` decimals, or no value when it is not a number.
+fn num(x: f64, decimals: usize) -> String {
+    if x.is_finite() {
+        format!("{x:.decimals$}")
+    } else {
+        String::new()
+    }
+}
+
+/// `a / b` with two decimals, or no value when it is undefined.
+fn ratio(a: f64, b: f64) -> String {
+    if b != 0.0 {
+        num(a / b, 2)
+    } else {
+        String::new()
+    }
+}
+
+/// A signed difference with `decimals` decimals, `+` for a gain, never `-0.00`.
+fn delta(d: f64, decimals: usize) -> String {
+    let scale = 10f64.powi(decimals as i32);
+    let rounded = (d * scale).round() / scale;
+    if !rounded.is_finite() {
+        String::new()
+    } else if rounded == 0.0 {
+        num(0.0, decimals)
+    } else {
+        format!("{rounded:+.decimals$}")
+    }
+}
+
+/// A retention as a percentage without trailing zeros: 1 → `100`, 0.125 → `12.5`.
+fn percent(r: f64) -> String {
+    let s = format!("{:.2}", r * 100.0);
+    s.trim_end_matches('0').trim_end_matches('.').to_owned()
+}
+
+fn vanilla<'a>(entries: &[&'a Entry]) -> Option<&'a Entry> {
+    entries
+        .iter()
+        .copied()
+        .find(|e| e.cell.method == Method::Vanilla)
+}
+
+/// Task names, in the dataset order of the first entry.
+fn tasks(entries: &[&Entry]) -> Vec<String> {
+    entries.first().map_or_else(Vec::new, |e| {
+        e.result
+            .summary
+            .tasks
+            .iter()
+            .map(|t| t.task.clone())
+            .collect()
+    })
+}
+
+fn task<'a>(e: &'a Entry, name: &str) -> Option<&'a TaskSummary> {
+    e.result.summary.tasks.iter().find(|t| t.task == name)
+}
+
+/// The sweep's configuration, said once under every table.
+fn config_note(entries: &[&Entry]) -> Vec<String> {
+    let Some(e) = entries.first() else {
+        return vec!["No finished cells.".into()];
+    };
+    let c = &e.result.config;
+    let o = &e.result.summary.overall;
+    let gripper = c
+        .gripper_dim
+        .map_or_else(|| "none".to_owned(), |g| g.to_string());
+    vec![format!(
+        "Episodes `{}` ({} episodes, {} queries per cell), model `{}`, query every {}, tolerance {}, gripper dimension {gripper}.",
+        c.episodes, o.episodes, o.queries, c.model, c.query_every, c.tolerance
+    )]
+}
+
+/// The first two columns of every table.
+fn key(e: &Entry) -> Vec<String> {
+    vec![percent(e.cell.retention.get()), e.cell.method.to_string()]
+}
+
+/// Table I's deterministic half: success proxy per task and on average, fidelity, L1 error to
+/// the full-token model, effective retention, FLOPs exact and by convention with reductions.
+fn main(entries: &[&Entry]) -> Table {
+    let names = tasks(entries);
+    let base = vanilla(entries).map(|v| &v.result.summary.overall);
+    let mut columns: Vec<String> = vec!["Retention (%)".into(), "Method".into()];
+    columns.extend(names.iter().cloned());
+    columns.extend(
+        [
+            "Avg success (%)",
+            "of vanilla (%)",
+            "Fidelity (%)",
+            "L1 to full",
+            "Eff. retention",
+            "GFLOPs",
+            "× vs vanilla",
+            "GFLOPs (conv.)",
+            "× vs vanilla (conv.)",
+        ]
+        .map(String::from),
+    );
+    let rows = entries
+        .iter()
+        .map(|e| {
+            let o = &e.result.summary.overall;
+            let mut r = key(e);
+            r.extend(
+                names
+                    .iter()
+                    .map(|n| task(e, n).map_or_else(String::new, |t| num(t.success_proxy, 2))),
+            );
+            r.push(num(o.success_proxy, 2));
+            r.push(base.map_or_else(String::new, |b| {
+                if b.success_proxy > 0.0 {
+                    num(100.0 * o.success_proxy / b.success_proxy, 1)
+                } else {
+                    String::new()
+                }
+            }));
+            r.push(num(o.fidelity, 2));
+            r.push(num(o.l1_full, 4));
+            r.push(num(o.effective_retention, 4));
+            r.push(num(o.gflops, 4));
+            r.push(base.map_or_else(String::new, |b| ratio(b.gflops, o.gflops)));
+            r.push(num(o.gflops_convention, 4));
+            r.push(base.map_or_else(String::new, |b| {
+                ratio(b.gflops_convention, o.gflops_convention)
+            }));
+            r
+        })
+        .collect();
+    let mut notes = vec![
+        "Success proxy (%): per task and on average over episodes, the share of executed actions within tolerance of the recorded expert's (open loop; docs/method.md); of vanilla = average / Vanilla's average.".to_owned(),
+        "Fidelity (%): the same against the full-token model's actions; L1 to full: mean range-normalised L1 error to them.".to_owned(),
+        "Eff. retention: mean fraction of visual tokens computed per layer, as executed. GFLOPs: mean per query, exact matmul count and the papers' convention; × = Vanilla's / the method's.".to_owned(),
+    ];
+    notes.extend(config_note(entries));
+    Table {
+        name: "main",
+        title:
+            "Success proxy, fidelity, retention and FLOPs per method and retention (deterministic)"
+                .into(),
+        columns,
+        text_columns: 2,
+        rows,
+        notes,
+    }
+}
+
+/// Table I's timing half: end-to-end latency and control frequency with speedups.
+fn main_timing(entries: &[&Entry]) -> Table {
+    let base = vanilla(entries).map(|v| &v.result.summary.timing);
+    let columns = [
+        "Retention (%)",
+        "Method",
+        "Latency (ms)",
+        "× vs vanilla",
+        "p50 (ms)",
+        "p95 (ms)",
+        "Model (ms)",
+        "Control (Hz)",
+        "× vs vanilla (Hz)",
+        "Routing (ms)",
+    ]
+    .map(String::from)
+    .to_vec();
+    let rows = entries
+        .iter()
+        .map(|e| {
+            let t = &e.result.summary.timing;
+            let mut r = key(e);
+            r.push(num(t.latency_ms[0], 2));
+            r.push(base.map_or_else(String::new, |b| ratio(b.latency_ms[0], t.latency_ms[0])));
+            r.push(num(t.latency_ms[1], 2));
+            r.push(num(t.latency_ms[2], 2));
+            r.push(num(t.model_ms[0], 2));
+            r.push(num(t.control_hz, 2));
+            r.push(base.map_or_else(String::new, |b| ratio(t.control_hz, b.control_hz)));
+            r.push(num(t.routing_ms[5], 3));
+            r
+        })
+        .collect();
+    let mut notes = vec![
+        format!(
+            "Latency: end-to-end (routing + model) per query, mean over the queries after the first {WARMUP_QUERIES}, with p50 and p95; × = Vanilla's / the method's. Control (Hz) = 1000 / mean latency; × = the method's / Vanilla's."
+        ),
+        "Measured on one machine, one run: not checked by `cargo xtask reproduce --check`."
+            .to_owned(),
+    ];
+    notes.extend(config_note(entries));
+    Table {
+        name: "main_timing",
+        title: "Latency and control frequency per method and retention (timing)".into(),
+        columns,
+        text_columns: 2,
+        rows,
+        notes,
+    }
+}
+
+/// The ablation order of the paper: VLA-Cache, + head filtering, + layer selection, TVCache.
+const ABLATION: [Method; 4] = [
+    Method::VlaCache,
+    Method::VlaCacheHead,
+    Method::VlaCacheLayer,
+    Method::TvCache,
+];
+
+/// The ablation table: each of TVCache's two mechanisms swapped into VLA-Cache alone, then
+/// both, per retention, with deltas against VLA-Cache.
+fn ablation(entries: &[&Entry]) -> Table {
+    let names = tasks(entries);
+    let mut columns: Vec<String> = vec!["Retention (%)".into(), "Method".into()];
+    columns.extend(names.iter().cloned());
+    columns.extend(
+        [
+            "Avg success (%)",
+            "Δ avg",
+            "Fidelity (%)",
+            "Δ fidelity",
+            "L1 to full",
+            "Δ L1",
+        ]
+        .map(String::from),
+    );
+    let row = |e: &Entry, vs: Option<&TaskSummary>| -> Vec<String> {
+        let o = &e.result.summary.overall;
+        let d = |f: fn(&TaskSummary) -> f64, decimals| {
+            vs.map_or_else(String::new, |b| delta(f(o) - f(b), decimals))
+        };
+        let mut r = key(e);
+        r.extend(
+            names
+                .iter()
+                .map(|n| task(e, n).map_or_else(String::new, |t| num(t.success_proxy, 2))),
+        );
+        r.push(num(o.success_proxy, 2));
+        r.push(d(|t| t.success_proxy, 2));
+        r.push(num(o.fidelity, 2));
+        r.push(d(|t| t.fidelity, 2));
+        r.push(num(o.l1_full, 4));
+        r.push(d(|t| t.l1_full, 4));
+        r
+    };
+    let mut rows: Vec<Vec<String>> = vanilla(entries).map(|v| row(v, None)).into_iter().collect();
+    let mut retentions: Vec<f64> = entries
+        .iter()
+        .filter(|e| ABLATION.contains(&e.cell.method))
+        .map(|e| e.cell.retention.get())
+        .collect();
+    retentions.dedup();
+    for r in retentions {
+        let at = |m: Method| {
+            entries
+                .iter()
+                .copied()
+                .find(|e| e.cell.method == m && e.cell.retention.get() == r)
+        };
+        let base = at(Method::VlaCache).map(|e| &e.result.summary.overall);
+        for m in ABLATION {
+            if let Some(e) = at(m) {
+                rows.push(row(e, base.filter(|_| m != Method::VlaCache)));
+            }
+        }
+    }
+    let mut notes = vec![
+        "vla-cache+head swaps in TVCache's attention-head filtering (token side), vla-cache+layer its reuse-layer selection (layer side); tvcache has both. Δ: against vla-cache at the same retention (for L1, lower is better).".to_owned(),
+        "Success proxy and fidelity as in the main table.".to_owned(),
+    ];
+    notes.extend(config_note(entries));
+    Table {
+        name: "ablation",
+        title: "Ablation of TVCache's two mechanisms against VLA-Cache (deterministic)".into(),
+        columns,
+        text_columns: 2,
+        rows,
+        notes,
+    }
+}
+
+/// The runtime-overhead table: the routing cost of each method by component.
+fn routing_timing(entries: &[&Entry]) -> Table {
+    let columns = [
+        "Retention (%)",
+        "Method",
+        "Patch sim.",
+        "Head filtering",
+        "Token selection",
+        "Reuse-layer selection",
+        "Bookkeeping",
+        "Total (ms)",
+    ]
+    .map(String::from)
+    .to_vec();
+    let rows = entries
+        .iter()
+        .filter(|e| e.cell.method != Method::Vanilla)
+        .map(|e| {
+            let mut r = key(e);
+            r.extend(
+                e.result
+                    .summary
+                    .timing
+                    .routing_ms
+                    .iter()
+                    .map(|&ms| num(ms, 3)),
+            );
+            r
+        })
+        .collect();
+    let mut notes = vec![
+        format!(
+            "Mean routing cost per query in ms, over the queries after the first {WARMUP_QUERIES}; the components sum to the total. Vanilla routes nothing."
+        ),
+        "Measured on one machine, one run: not checked by `cargo xtask reproduce --check`."
+            .to_owned(),
+    ];
+    notes.extend(config_note(entries));
+    Table {
+        name: "routing_timing",
+        title: "Routing overhead by component per method and retention (timing)".into(),
+        columns,
+        text_columns: 2,
+        rows,
+        notes,
+    }
+}
+
+/// Prints the main table and lists every table file written.
+pub fn print_written(written: &[PathBuf]) -> Result<()> {
+    if let Some(main) = written.iter().find(|p| is_named(p, "main.md")) {
+        let text =
+            std::fs::read_to_string(main).with_context(|| format!("reading {}", main.display()))?;
+        // Skip the generated-file marker; the rest is the table.
+        println!("{}", text.lines().skip(1).collect::<Vec<_>>().join("\n"));
+    }
+    let names: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
+    println!("tables: {}", names.join(", "));
+    Ok(())
+}
+
+fn is_named(path: &Path, name: &str) -> bool {
+    path.file_name().is_some_and(|n| n == name)
+}
+
+#[cfg(test)]
+mod tests {
+    use tvcache_types::Retention;
+
+    use super::*;
+    use crate::replay::ReplayConfig;
+    use crate::report::results::{Cell, CellResult};
+    use crate::report::summary::{Summary, Timing};
+
+    fn check(got: String, expected: &str) {
+        assert_eq!(got, expected);
+    }
+
+    /// A cell with the given success proxy, fidelity, GFLOPs and mean latency.
+    fn entry(method: Method, r: f64, success: f64, fidelity: f64, gflops: f64, ms: f64) -> Entry {
+        let figures = |task: &str| TaskSummary {
+            task: task.into(),
+            episodes: 1,
+            queries: 20,
+            success_proxy: success,
+            fidelity,
+            l1_expert: 0.0,
+            l1_full: 0.0,
+            effective_retention: r,
+            gflops,
+            gflops_convention: gflops / 2.0,
+            mean_reuse: 0.0,
+            forced: 0,
+        };
+        let result = CellResult {
+            method: method.to_string(),
+            retention: r,
+            config: ReplayConfig {
+                episodes: "e".into(),
+                model: "m".into(),
+                query_every: 1,
+                tolerance: 0.1,
+                gripper_dim: None,
+            },
+            reuse_per_layer: vec![],
+            drop_per_layer: vec![],
+            summary: Summary {
+                tasks: vec![figures("reach")],
+                overall: figures("overall"),
+                timing: Timing {
+                    measured: 10,
+                    latency_ms: [ms; 3],
+                    model_ms: [ms; 3],
+                    control_hz: 1e3 / ms,
+                    routing_ms: [0.0; 6],
+                },
+            },
+        };
+        Entry {
+            cell: Cell {
+                method,
+                retention: Retention::new(r).expect("valid ratio"),
+            },
+            result,
+            file: "results.jsonl".into(),
+            line: 1,
+        }
+    }
+
+    fn column<'a>(t: &'a Table, row: usize, name: &str) -> &'a str {
+        let i = t.columns.iter().position(|c| c == name).expect("column");
+        &t.rows[row][i]
+    }
+
+    #[test]
+    fn ratios_and_deltas_by_hand() {
+        // Given out of order: the tables put them in grid order (vanilla, vla-cache, tvcache).
+        let entries = [
+            entry(Method::TvCache, 0.5, 45.0, 90.0, 0.5, 40.0),
+            entry(Method::Vanilla, 1.0, 50.0, 100.0, 2.0, 80.0),
+            entry(Method::VlaCache, 0.5, 40.0, 95.5, 1.0, 50.0),
+        ];
+        let tables = build(&entries);
+        let (main, timing, ablation) = (&tables[0], &tables[1], &tables[2]);
+        check(column(main, 0, "Method").into(), "vanilla");
+        check(column(main, 2, "Method").into(), "tvcache");
+        // 45 / 50 = 90 % of Vanilla's average; 2 / 0.5 = 4× fewer FLOPs, the same by convention.
+        check(column(main, 2, "of vanilla (%)").into(), "90.0");
+        check(column(main, 2, "× vs vanilla").into(), "4.00");
+        check(column(main, 2, "× vs vanilla (conv.)").into(), "4.00");
+        check(column(main, 1, "reach").into(), "40.00");
+        // 80 ms / 40 ms = 2× faster; 25 Hz / 12.5 Hz = 2× the control rate.
+        check(column(timing, 2, "× vs vanilla").into(), "2.00");
+        check(column(timing, 2, "Control (Hz)").into(), "25.00");
+        check(column(timing, 2, "× vs vanilla (Hz)").into(), "2.00");
+        // Ablation rows: vanilla, vla-cache, tvcache; deltas against vla-cache: 45 − 40, 90 − 95.5.
+        check(column(ablation, 2, "Method").into(), "tvcache");
+        check(column(ablation, 2, "Δ avg").into(), "+5.00");
+        check(column(ablation, 2, "Δ fidelity").into(), "-5.50");
+        check(column(ablation, 1, "Δ avg").into(), "");
+        // Without a Vanilla cell there is nothing to divide by.
+        let alone = build(&entries[..1]);
+        check(column(&alone[0], 0, "× vs vanilla").into(), "");
+    }
+
+    #[test]
+    fn number_formats_by_hand() {
+        check(percent(1.0), "100");
+        check(percent(0.125), "12.5");
+        check(percent(0.3), "30");
+        check(num(f64::NAN, 2), "");
+        check(num(2.0 / 3.0, 4), "0.6667");
+        check(ratio(4.0139, 2.6913), "1.49");
+        check(ratio(1.0, 0.0), "");
+        check(delta(98.6 - 98.2, 2), "+0.40");
+        check(delta(97.2 - 97.4, 2), "-0.20");
+        check(delta(-0.001, 2), "0.00");
+        check(delta(f64::NAN, 2), "");
+    }
+}

@@ -1,0 +1,122 @@
+//! The size of a policy (the flags `init-model` and `train` share) and a random policy of that
+//! size for a dataset.
+
+use anyhow::{Result, bail};
+use clap::Args;
+use tvcache_episodes::Dataset;
+use tvcache_model::{HfLlamaConfig, LlamaConfig, Tokenizer, Vla, VlaConfig};
+use tvcache_types::VisualGrid;
+
+/// The size of a policy; its inputs and outputs come from the episodes.
+#[derive(Debug, Clone, Args, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct ModelShape {
+    /// Decoder layers (K = 4 reuse layers with d_min = 2 need at least 7).
+    #[arg(long, default_value_t = 8)]
+    pub layers: usize,
+    /// Model width d.
+    #[arg(long, default_value_t = 128)]
+    pub hidden: usize,
+    /// Attention heads.
+    #[arg(long, default_value_t = 8)]
+    pub heads: usize,
+    /// Key/value heads (grouped-query attention when below --heads).
+    #[arg(long, default_value_t = 8)]
+    pub kv_heads: usize,
+    /// MLP width m (LLaMA-2-7B's ratio m/d = 11008/4096 ≈ 2.69 by default).
+    #[arg(long)]
+    pub intermediate: Option<usize>,
+    /// Patch side in pixels (14, OpenVLA's).
+    #[arg(long, default_value_t = 14)]
+    pub patch: usize,
+    /// Action chunk length (OpenVLA-OFT predicts 8 steps).
+    #[arg(long, default_value_t = 8)]
+    pub chunk: usize,
+    /// The gripper's action dimension, compared by sign in the proxies.
+    #[arg(long)]
+    pub gripper_dim: Option<usize>,
+}
+
+impl ModelShape {
+    /// The MLP width m: `--intermediate`, else d · 11008/4096 rounded (LLaMA-2-7B's ratio).
+    pub fn intermediate_size(&self) -> usize {
+        self.intermediate
+            .unwrap_or((self.hidden as f64 * 11008.0 / 4096.0).round() as usize)
+    }
+}
+
+/// A randomly initialised policy of `shape` for the episodes of `ds`, on `device`. The action
+/// bounds are `bounds` when given, else each dimension's minimum and maximum over `ds`.
+pub fn random_model(
+    ds: &Dataset,
+    shape: &ModelShape,
+    bounds: Option<(Vec<f32>, Vec<f32>)>,
+    seed: u64,
+    device: &tvcache_model::Device,
+) -> Result<Vla> {
+    let Some(first) = ds.episodes.first() else {
+        bail!("{}: no episodes", ds.root.display());
+    };
+    let (h, w) = first.image_size;
+    let cameras = first.cameras.len().max(1);
+    let Some(grid) = VisualGrid::for_image(h, w, shape.patch, cameras) else {
+        bail!(
+            "--patch: {} does not divide the episodes' image_size [{h}, {w}]",
+            shape.patch
+        );
+    };
+    let a = first.action_dim();
+    let p = first
+        .proprio
+        .as_ref()
+        .and_then(|r| r.first())
+        .map_or(0, Vec::len);
+    let mut lo = vec![f32::INFINITY; a];
+    let mut hi = vec![f32::NEG_INFINITY; a];
+    for ep in &ds.episodes {
+        if ep.image_size != (h, w) || ep.cameras.len().max(1) != cameras || ep.action_dim() != a {
+            bail!(
+                "{}: episodes differ in image_size, cameras or action width from {}",
+                ep.dir.display(),
+                first.dir.display()
+            );
+        }
+        for row in &ep.actions {
+            for d in 0..a {
+                lo[d] = lo[d].min(row[d]);
+                hi[d] = hi[d].max(row[d]);
+            }
+        }
+    }
+    let hf = HfLlamaConfig {
+        hidden_size: shape.hidden,
+        intermediate_size: shape.intermediate_size(),
+        num_hidden_layers: shape.layers,
+        num_attention_heads: shape.heads,
+        num_key_value_heads: Some(shape.kv_heads),
+        head_dim: None,
+        rms_norm_eps: 1e-5,
+        rope_theta: Some(10_000.0),
+        rope_parameters: None,
+        rope_scaling: None,
+        max_position_embeddings: 1024,
+        hidden_act: "silu".into(),
+        attention_bias: false,
+        mlp_bias: false,
+        vocab_size: None,
+    };
+    let backbone = LlamaConfig::from_hf(&hf, "command line")?;
+    let config = VlaConfig {
+        grid,
+        action_dim: a,
+        chunk: shape.chunk,
+        proprio_dim: p,
+        action_bounds: Some(bounds.unwrap_or((lo, hi))),
+        gripper_dim: shape.gripper_dim,
+    };
+    if shape.chunk == 0 {
+        bail!("--chunk: 0 must be positive");
+    }
+    let tokenizer =
+        Tokenizer::from_instructions(ds.episodes.iter().map(|e| e.instruction.as_str()));
+    Ok(Vla::random(backbone, config, tokenizer, seed, device))
+}

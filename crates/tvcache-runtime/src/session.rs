@@ -1,0 +1,179 @@
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tvcache_methods::{Method, PreviousStep, Router, RouterConfig};
+use tvcache_model::{KvCache, Vla};
+use tvcache_types::{Capture, CaptureRequest, Frame, Retention};
+
+use crate::probe::StepProbe;
+use crate::{Observation, RuntimeError, StepOutput, StepTimings};
+
+/// One policy serving one stream of observations with one method: the model, the router, the
+/// cache, and what the previous step left for routing the next.
+///
+/// Build one per episode stream (a replay, a connection) and call [`PolicySession::step`] once
+/// per query; [`PolicySession::reset`] starts a new episode, after which the session behaves as
+/// a fresh one.
+#[derive(Debug)]
+pub struct PolicySession {
+    model: Arc<Vla>,
+    router: Router,
+    cache: KvCache,
+    /// Captured at every layer besides what the router asks (e.g. for an evaluation).
+    extra: CaptureRequest,
+    /// The previous step's frames (height, width, pixels), empty on the first step.
+    previous: Vec<(usize, usize, Vec<u8>)>,
+    /// What the previous step's forward captured; `None` on the first step.
+    capture: Option<Capture>,
+    /// The last instruction and its prompt ids.
+    prompt: Option<(String, Vec<usize>)>,
+}
+
+impl PolicySession {
+    /// A session of `method` at `retention` on `model`, with the routing parameters of
+    /// `config`. Every method, caching or pruning, is built here the same way.
+    pub fn new(
+        model: Arc<Vla>,
+        method: Method,
+        config: &RouterConfig,
+        retention: Retention,
+    ) -> Result<Self, RuntimeError> {
+        let grid = model.config().grid;
+        let router = Router::new(
+            method,
+            config,
+            grid,
+            model.backbone.config().layers,
+            retention,
+        )?;
+        let cache = model
+            .backbone
+            .new_cache(grid.num_tokens(), None, &model.device())?;
+        Ok(PolicySession {
+            model,
+            router,
+            cache,
+            extra: CaptureRequest::NONE,
+            previous: Vec::new(),
+            capture: None,
+            prompt: None,
+        })
+    }
+
+    /// Also captures `extra` at every layer of every step (readable with
+    /// [`PolicySession::capture`]); the method's own routing is unchanged.
+    pub fn with_capture(mut self, extra: CaptureRequest) -> Self {
+        self.extra = extra;
+        self
+    }
+
+    /// The policy.
+    pub fn model(&self) -> &Arc<Vla> {
+        &self.model
+    }
+
+    /// The method's router.
+    pub fn router(&self) -> &Router {
+        &self.router
+    }
+
+    /// What the last step captured, which the next step's routing reads; `None` before the
+    /// first step of an episode.
+    pub fn capture(&self) -> Option<&Capture> {
+        self.capture.as_ref()
+    }
+
+    /// Starts a new episode: the cache is invalidated and nothing of the previous steps is read
+    /// again, so the next step computes everything.
+    pub fn reset(&mut self) {
+        self.cache.reset();
+        self.previous.clear();
+        self.capture = None;
+    }
+
+    /// Runs one query: routes it from the previous step, executes the plan (with the router's
+    /// in-forward decisions), and keeps its frames and capture for the next query.
+    pub fn step(&mut self, obs: &Observation<'_>) -> Result<StepOutput, RuntimeError> {
+        let routed = match &self.capture {
+            None => self.router.route(None, obs.frames)?,
+            Some(capture) => {
+                let frames = self
+                    .previous
+                    .iter()
+                    .map(|(h, w, pixels)| Frame::new(*h, *w, pixels))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let previous = PreviousStep {
+                    frames: &frames,
+                    capture,
+                };
+                self.router.route(Some(&previous), obs.frames)?
+            }
+        };
+        if self
+            .prompt
+            .as_ref()
+            .is_none_or(|(text, _)| text != obs.instruction)
+        {
+            let ids = self.model.encode(obs.instruction);
+            self.prompt = Some((obs.instruction.to_owned(), ids));
+        }
+        let prompt = self
+            .prompt
+            .as_ref()
+            .map_or(&[][..], |(_, ids)| ids.as_slice());
+        let input = tvcache_model::Observation {
+            frames: obs.frames,
+            prompt,
+            proprio: obs.proprio,
+        };
+        let mut plan = routed.plan;
+        let mut capture = self.capture.take().unwrap_or_default();
+        capture.clear();
+        let mut probe = StepProbe {
+            router: &self.router,
+            extra: self.extra,
+            capture: &mut capture,
+            decisions: Duration::ZERO,
+        };
+        let start = Instant::now();
+        let out = self
+            .model
+            .step(&input, &mut plan, &mut self.cache, &mut probe);
+        let elapsed = start.elapsed();
+        let decisions = probe.decisions;
+        let out = match out {
+            Ok(out) => out,
+            Err(e) => {
+                // The cache may hold a half-written step: what follows starts afresh.
+                self.reset();
+                return Err(e.into());
+            }
+        };
+        self.keep_frames(obs.frames);
+        self.capture = Some(capture);
+        let mut routing = routed.timings;
+        routing.token_selection += decisions;
+        routing.total += decisions;
+        Ok(StepOutput {
+            actions: out.actions,
+            plan,
+            stats: routed.stats,
+            timings: StepTimings {
+                model: elapsed.saturating_sub(decisions),
+                routing,
+            },
+            forced: out.planned.enforced.forced(),
+            flops: out.flops,
+        })
+    }
+
+    /// Copies this step's frames into the buffers of the previous ones, reusing their memory.
+    fn keep_frames(&mut self, frames: &[Frame<'_>]) {
+        self.previous.resize_with(frames.len(), Default::default);
+        for ((h, w, pixels), frame) in self.previous.iter_mut().zip(frames) {
+            (*h, *w) = (frame.height(), frame.width());
+            pixels.clear();
+            pixels.extend_from_slice(frame.pixels());
+        }
+    }
+}

@@ -1,0 +1,254 @@
+//! The step runtime driven directly, without the CLI: a session replays episodes of synthetic
+//! frames through every method.
+
+use std::sync::Arc;
+
+use tvcache_methods::{FASTV_LAYER, Method, Outcome, RouterConfig, SparseVlm};
+use tvcache_model::{Backend, LlamaConfig, Tokenizer, Vla, VlaConfig};
+use tvcache_runtime::{Observation, PolicySession, RuntimeError, StepOutput};
+use tvcache_types::{Frame, Plan, Retention, VisualGrid};
+
+const INSTRUCTIONS: [&str; 2] = ["push the red block left", "open the top drawer"];
+
+/// 8 layers (TVCache's schedule needs 7), d = 32, grouped-query attention; one camera of 4×4
+/// patches of 4 px; chunks of 2 actions of 3 dimensions; 2 proprio values.
+fn model() -> Arc<Vla> {
+    let backbone = LlamaConfig {
+        hidden: 32,
+        intermediate: 48,
+        layers: 8,
+        heads: 4,
+        kv_heads: 2,
+        head_dim: 8,
+        rms_eps: 1e-5,
+        rope_theta: 10_000.0,
+        max_positions: 64,
+        attention_bias: false,
+        mlp_bias: false,
+    };
+    let config = VlaConfig {
+        grid: VisualGrid::new(4, 4, 4, 1).expect("positive grid"),
+        action_dim: 3,
+        chunk: 2,
+        proprio_dim: 2,
+        action_bounds: None,
+        gripper_dim: None,
+    };
+    let tokenizer = Tokenizer::from_instructions(INSTRUCTIONS);
+    let device = Backend::default().device();
+    Arc::new(Vla::random(backbone, config, tokenizer, 11, &device))
+}
+
+/// A recorded stream: per step one 16×16 frame, the instruction and the proprio.
+struct Episode {
+    frames: Vec<Vec<u8>>,
+    instruction: &'static str,
+    proprio: Vec<[f32; 2]>,
+}
+
+/// A fixed random background with a 4×4 block that moves one patch right every other step:
+/// most patches are static, a few change.
+fn episode(seed: u64, steps: usize, instruction: &'static str) -> Episode {
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    let mut next = move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (state >> 33) as u8
+    };
+    let background: Vec<u8> = (0..16 * 16 * 3).map(|_| next()).collect();
+    let frames = (0..steps)
+        .map(|t| {
+            let mut f = background.clone();
+            let (x0, y0) = ((t / 2) % 4 * 4, 4 + (seed as usize % 2) * 4);
+            for y in y0..y0 + 4 {
+                for x in x0..x0 + 4 {
+                    f[(y * 16 + x) * 3..][..3].copy_from_slice(&[250, 20, 20]);
+                }
+            }
+            f
+        })
+        .collect();
+    let proprio = (0..steps).map(|t| [t as f32 * 0.1, -0.5]).collect();
+    Episode {
+        frames,
+        instruction,
+        proprio,
+    }
+}
+
+/// What a step decided and produced, without its timings.
+#[derive(Debug, PartialEq)]
+struct Record {
+    actions: Vec<Vec<f32>>,
+    plan: Plan,
+    outcome: Outcome,
+    p_static: Vec<usize>,
+    p_reuse: Vec<usize>,
+    reuse_layers: Vec<usize>,
+    flops: u64,
+    forced: usize,
+}
+
+impl From<StepOutput> for Record {
+    fn from(out: StepOutput) -> Self {
+        Record {
+            flops: out.flops.total(),
+            forced: out.forced,
+            outcome: out.stats.outcome,
+            p_static: out.stats.p_static,
+            p_reuse: out.stats.p_reuse,
+            reuse_layers: out.stats.reuse_layers,
+            actions: out.actions,
+            plan: out.plan,
+        }
+    }
+}
+
+fn play(session: &mut PolicySession, ep: &Episode) -> Vec<Record> {
+    ep.frames
+        .iter()
+        .zip(&ep.proprio)
+        .map(|(pixels, proprio)| {
+            let frames = [Frame::new(16, 16, pixels).expect("16·16·3 bytes")];
+            let obs = Observation {
+                frames: &frames,
+                instruction: ep.instruction,
+                proprio: Some(proprio),
+            };
+            session.step(&obs).expect("valid step").into()
+        })
+        .collect()
+}
+
+fn session(model: &Arc<Vla>, method: Method) -> PolicySession {
+    PolicySession::new(
+        Arc::clone(model),
+        method,
+        &RouterConfig::default(),
+        Retention::new(0.5).expect("ratio"),
+    )
+    .expect("valid session")
+}
+
+#[test]
+fn a_reset_session_replays_like_fresh_sessions() {
+    let model = model();
+    let (a, b) = (
+        episode(1, 7, INSTRUCTIONS[0]),
+        episode(2, 6, INSTRUCTIONS[1]),
+    );
+    for method in Method::ALL {
+        let mut one = session(&model, method);
+        let first = play(&mut one, &a);
+        one.reset();
+        let second = play(&mut one, &b);
+        assert_eq!(first, play(&mut session(&model, method), &a), "{method}: a");
+        assert_eq!(
+            second,
+            play(&mut session(&model, method), &b),
+            "{method}: b"
+        );
+        // Without the reset the second episode's first step would read the first's last
+        // capture: a caching method routes it instead of computing everything.
+        if method.mechanisms().is_some() {
+            assert_eq!(second[0].outcome, Outcome::FirstStep, "{method}");
+            let mut stale = session(&model, method);
+            play(&mut stale, &a);
+            let carried = play(&mut stale, &b);
+            assert_eq!(carried[0].outcome, Outcome::Routed, "{method}");
+            assert_ne!(carried[0], second[0], "{method}: the reset changes nothing");
+        }
+    }
+}
+
+#[test]
+fn every_method_executes_what_it_decides() {
+    let model = model();
+    let ep = episode(3, 6, INSTRUCTIONS[0]);
+    let reused = |r: &Record| (0..8).map(|l| r.plan.counts(l)[1]).sum::<usize>();
+    let dropped = |r: &Record, l: usize| r.plan.counts(l)[2];
+    for method in Method::ALL {
+        let records = play(&mut session(&model, method), &ep);
+        let full = records[0].flops;
+        match (method.mechanisms(), method.pruning()) {
+            (Some(_), _) => {
+                assert!(records[1..].iter().all(|r| r.outcome == Outcome::Routed));
+                assert!(
+                    records[1..].iter().any(|r| reused(r) > 0 && r.flops < full),
+                    "{method} reuses nothing"
+                );
+            }
+            (None, Some(_)) => {
+                // Pruning decides within every step, the first included.
+                assert!(
+                    records
+                        .iter()
+                        .all(|r| r.flops < records_vanilla_flops(&model))
+                );
+                // DivPrune drops from layer 0, SparseVLM after its first pruning layer, FastV
+                // from K = 2.
+                let sparse = SparseVlm::new(8, Retention::new(0.5).expect("ratio"), 16);
+                let from = match method {
+                    Method::DivPrune => 0,
+                    Method::SparseVlm => sparse.expect("fits 8 layers").prune_layers()[0] + 1,
+                    _ => FASTV_LAYER,
+                };
+                assert!(
+                    records
+                        .iter()
+                        .all(|r| dropped(r, 7) == 8 && dropped(r, from) > 0),
+                    "{method}: {:?}",
+                    records[0].plan
+                );
+            }
+            (None, None) => assert!(records.iter().all(|r| reused(r) == 0 && r.flops == full)),
+        }
+    }
+}
+
+fn records_vanilla_flops(model: &Arc<Vla>) -> u64 {
+    let ep = episode(3, 1, INSTRUCTIONS[0]);
+    play(&mut session(model, Method::Vanilla), &ep)[0].flops
+}
+
+#[test]
+fn a_bad_observation_is_a_typed_error_and_the_session_goes_on() {
+    let model = model();
+    let ep = episode(4, 3, INSTRUCTIONS[0]);
+    let mut s = session(&model, Method::TvCache);
+    let good = play(&mut s, &ep);
+    let small = vec![0u8; 8 * 8 * 3];
+    let frames = [Frame::new(8, 8, &small).expect("8·8·3 bytes")];
+    let obs = Observation {
+        frames: &frames,
+        instruction: ep.instruction,
+        proprio: Some(&[0.0, 0.0]),
+    };
+    let err = s.step(&obs).expect_err("an 8×8 frame for a 16×16 grid");
+    assert!(matches!(err, RuntimeError::Methods(_)), "{err}");
+    assert!(err.to_string().contains("8×8"), "{err}");
+    // No proprio for a model that takes it: the model names the input.
+    s.reset();
+    let frames = [Frame::new(16, 16, &ep.frames[0]).expect("16·16·3 bytes")];
+    let err = s
+        .step(&Observation {
+            frames: &frames,
+            instruction: ep.instruction,
+            proprio: None,
+        })
+        .expect_err("missing proprio");
+    assert!(err.to_string().contains("proprio"), "{err}");
+    // After the errors the session replays as before, from a fresh episode.
+    s.reset();
+    assert_eq!(play(&mut s, &ep), good);
+}
+
+#[test]
+fn a_session_can_move_to_another_thread() {
+    fn send<T: Send + 'static>(_: &T) {}
+    let s = session(&model(), Method::TvCache);
+    send(&s);
+}
