@@ -1,11 +1,15 @@
 //! Developer tasks behind `cargo xtask`, as a library so tests can run their logic.
 //!
-//! - `ci`: what `.ci/run` runs (format check, clippy, the README's test command).
+//! - `ci`: what `.ci/run` runs (format check, clippy, the README's test command, the drift check
+//!   of `docs/results/`).
 //! - `reproduce [--check]`: runs `tvcache sweep` on the bundled fixtures with the bundled model
 //!   into a scratch directory, adds the OpenVLA-OFT FLOPs table (`tvcache flops`), and replaces
 //!   `docs/results/` with the result — or, with `--check`, compares the deterministic files
 //!   byte for byte with `docs/results/` and fails on the first difference ([`check_generated`]).
 //!   Timing files (names ending in `_timing`) are regenerated but never checked.
+//! - `bench-peer`: the burn forward and training step against PyTorch on the same work,
+//!   alternating, into `docs/results/peer_timing.md` (needs a PyTorch environment; never part of
+//!   the tests).
 //!
 //! xtask runs the `tvcache` binary through `cargo run` and depends on no workspace crate, so
 //! building it never builds burn.
@@ -15,9 +19,11 @@
 mod cargo;
 mod drift;
 mod flops_table;
+mod peer;
 mod reproduce;
 
 pub use cargo::{cargo, cargo_stdout};
 pub use drift::{check_generated, is_timing};
 pub use flops_table::{MARKER, flops_tables, scaled_counts, schedule_spec};
+pub use peer::bench_peer;
 pub use reproduce::{ci, reproduce};

@@ -1,4 +1,4 @@
-//! `cargo xtask ci` | `cargo xtask reproduce [--check]`.
+//! `cargo xtask ci` | `cargo xtask reproduce [--check]` | `cargo xtask bench-peer`.
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -18,8 +18,11 @@ fn main() -> ExitCode {
         ["ci"] => xtask::ci(root),
         ["reproduce"] => xtask::reproduce(root, false),
         ["reproduce", "--check"] => xtask::reproduce(root, true),
+        ["bench-peer"] => xtask::bench_peer(root),
         _ => {
-            eprintln!("usage: cargo xtask ci | cargo xtask reproduce [--check]");
+            eprintln!(
+                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer"
+            );
             return ExitCode::from(2);
         }
     };
