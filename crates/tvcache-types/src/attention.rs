@@ -15,7 +15,20 @@ pub struct TextVisionAttention<'a> {
 
 impl<'a> TextVisionAttention<'a> {
     /// Wraps a `[heads, text, vision]` view after checking its values.
+    ///
+    /// The check runs on every routed step over the whole block (557 k values at OpenVLA-OFT's
+    /// size), so it is a fold without early exit that the compiler vectorises; only a block that
+    /// fails it is searched for the first offending position.
     pub fn new(view: ArrayView3<'a, f32>) -> Result<Self, TypesError> {
+        // NaN and ±∞ fall outside the range; −0 is inside.
+        let valid = |x: f32| (0.0..=f32::MAX).contains(&x);
+        let all_valid = match view.as_slice() {
+            Some(values) => values.iter().fold(true, |ok, &x| ok & valid(x)),
+            None => view.iter().fold(true, |ok, &x| ok & valid(x)),
+        };
+        if all_valid {
+            return Ok(TextVisionAttention { view });
+        }
         if let Some(((head, text, vision), &value)) = view
             .indexed_iter()
             .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
@@ -77,6 +90,27 @@ mod tests {
         ));
         a[[1, 2, 3]] = -0.5;
         assert!(TextVisionAttention::new(a.view()).is_err());
+        a[[1, 2, 3]] = f32::INFINITY;
+        assert!(TextVisionAttention::new(a.view()).is_err());
+        a[[1, 2, 3]] = -0.0;
+        assert!(
+            TextVisionAttention::new(a.view()).is_ok(),
+            "−0 is a zero weight"
+        );
+        // A view that is not contiguous takes the same check; positions are the view's.
+        a[[0, 1, 2]] = f32::NAN;
+        let permuted = a.view().permuted_axes([1, 0, 2]);
+        assert!(permuted.as_slice().is_none());
+        let err = TextVisionAttention::new(permuted).unwrap_err();
+        assert!(matches!(
+            err,
+            TypesError::AttentionValue {
+                head: 1,
+                text: 0,
+                vision: 2,
+                ..
+            }
+        ));
     }
 
     #[test]
