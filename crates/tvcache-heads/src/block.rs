@@ -19,6 +19,7 @@ pub(crate) fn check_block(c: &TextVisionAttention<'_>) -> Result<(), HeadsError>
 
 /// `Σ x` over a contiguous slice in eight independent lanes, so that the compiler can vectorise
 /// it (a single running `f32` sum is one dependent add per element).
+#[inline(always)]
 pub(crate) fn lane_sum(x: &[f32]) -> f32 {
     const LANES: usize = 8;
     let mut acc = [0.0f32; LANES];

@@ -1,6 +1,6 @@
 use tvcache_types::TextVisionAttention;
 
-use tvcache_types::entropy::normalized_entropy;
+use tvcache_types::entropy::{normalized_entropy, vectorized};
 
 use crate::HeadsError;
 use crate::block::{check_block, lane_sum};
@@ -63,31 +63,38 @@ pub fn score_heads(
     let mut row_entropies = Vec::with_capacity(c.text());
     // Only used for rows that are not contiguous in memory.
     let mut scratch = Vec::new();
-    let scores = (0..c.heads())
-        .map(|n| {
-            row_sums.clear();
-            row_entropies.clear();
-            for row in c.head(n).rows() {
-                let slice = match row.as_slice() {
-                    Some(slice) => slice,
-                    None => {
-                        scratch.clear();
-                        scratch.extend(row.iter().copied());
-                        &scratch
+    // Compiled for the CPU's widest vector unit: the row sums and entropies are the routing's
+    // hot loop (bit-identical results at every width, see `vectorized`).
+    let scores = vectorized(
+        #[inline(always)]
+        || {
+            (0..c.heads())
+                .map(|n| {
+                    row_sums.clear();
+                    row_entropies.clear();
+                    for row in c.head(n).rows() {
+                        let slice = match row.as_slice() {
+                            Some(slice) => slice,
+                            None => {
+                                scratch.clear();
+                                scratch.extend(row.iter().copied());
+                                &scratch
+                            }
+                        };
+                        row_sums.push(lane_sum(slice));
+                        row_entropies.push(normalized_entropy(slice));
                     }
-                };
-                row_sums.push(lane_sum(slice));
-                row_entropies.push(normalized_entropy(slice));
-            }
-            let intensity = response_intensity(&row_sums);
-            let entropy = attention_entropy(&row_entropies);
-            HeadScore {
-                intensity,
-                entropy,
-                score: head_score(intensity, entropy, weights),
-            }
-        })
-        .collect();
+                    let intensity = response_intensity(&row_sums);
+                    let entropy = attention_entropy(&row_entropies);
+                    HeadScore {
+                        intensity,
+                        entropy,
+                        score: head_score(intensity, entropy, weights),
+                    }
+                })
+                .collect::<Vec<_>>()
+        },
+    );
     Ok(scores)
 }
 

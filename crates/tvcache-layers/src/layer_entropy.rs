@@ -1,6 +1,6 @@
 use ndarray::{Array2, ArrayView2, Axis};
 use tvcache_types::TextVisionAttention;
-use tvcache_types::entropy::normalized_entropy;
+use tvcache_types::entropy::{normalized_entropy, vectorized};
 
 use crate::LayersError;
 
@@ -31,24 +31,33 @@ pub fn layer_entropy(block: ArrayView2<'_, f32>) -> Result<f32, LayersError> {
     if rows == 0 || cols == 0 {
         return Err(LayersError::EmptyBlock { rows, cols });
     }
-    let mut scratch: Vec<f32> = Vec::new();
-    let mut total = 0.0f64;
-    for (row_index, row) in block.axis_iter(Axis(0)).enumerate() {
-        let values: &[f32] = match row.to_slice() {
-            Some(slice) => slice,
-            None => {
-                scratch.clear();
-                scratch.extend(row.iter().copied());
-                &scratch
+    // Compiled for the CPU's widest vector unit (bit-identical results at every width, see
+    // `vectorized`).
+    let total = vectorized(
+        #[inline(always)]
+        || -> Result<f64, LayersError> {
+            let mut scratch: Vec<f32> = Vec::new();
+            let mut total = 0.0f64;
+            for (row_index, row) in block.axis_iter(Axis(0)).enumerate() {
+                let values: &[f32] = match row.to_slice() {
+                    Some(slice) => slice,
+                    None => {
+                        scratch.clear();
+                        scratch.extend(row.iter().copied());
+                        &scratch
+                    }
+                };
+                check_row(row_index, values)?;
+                total += f64::from(normalized_entropy(values));
             }
-        };
-        check_row(row_index, values)?;
-        total += f64::from(normalized_entropy(values));
-    }
+            Ok(total)
+        },
+    )?;
     Ok((total / rows as f64) as f32)
 }
 
 /// Rejects NaN, infinite and negative values, naming the first offender.
+#[inline(always)]
 fn check_row(row: usize, values: &[f32]) -> Result<(), LayersError> {
     // A fold without early exit, which the compiler vectorises; NaN and ±∞ are outside the range.
     let valid = |x: f32| (0.0..=f32::MAX).contains(&x);

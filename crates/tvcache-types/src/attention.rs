@@ -22,10 +22,13 @@ impl<'a> TextVisionAttention<'a> {
     pub fn new(view: ArrayView3<'a, f32>) -> Result<Self, TypesError> {
         // NaN and ±∞ fall outside the range; −0 is inside.
         let valid = |x: f32| (0.0..=f32::MAX).contains(&x);
-        let all_valid = match view.as_slice() {
-            Some(values) => values.iter().fold(true, |ok, &x| ok & valid(x)),
-            None => view.iter().fold(true, |ok, &x| ok & valid(x)),
-        };
+        let all_valid = crate::entropy::vectorized(
+            #[inline(always)]
+            || match view.as_slice() {
+                Some(values) => values.iter().fold(true, |ok, &x| ok & valid(x)),
+                None => view.iter().fold(true, |ok, &x| ok & valid(x)),
+            },
+        );
         if all_valid {
             return Ok(TextVisionAttention { view });
         }

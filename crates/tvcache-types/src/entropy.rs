@@ -3,7 +3,8 @@
 //!
 //! Routing runs every control step over `layers × L_t × L_v` attention values (32 × 34 × 512 ≈
 //! 557 k for OpenVLA-OFT), so the logarithm here is a branch-free polynomial that the compiler
-//! vectorises, accurate to a few ulp of `f32`, instead of a libm call per element.
+//! vectorises, accurate to a few ulp of `f32`, instead of a libm call per element; and the loops
+//! that run it are compiled for the widest vector unit the CPU has ([`vectorized`]).
 
 /// `ln x` for positive normal `x`, branch-free and vectorisable; relative error below 1e-6.
 ///
@@ -23,11 +24,29 @@ pub fn fast_ln(x: f32) -> f32 {
     e as f32 * std::f32::consts::LN_2 + series
 }
 
+/// Runs `kernel` compiled for the widest vector unit of this CPU that the build dispatches to (on
+/// x86-64: AVX2 with FMA where present, else the SSE2 baseline), chosen at run time, so one build
+/// is fast on every machine. The functions of this module are inlined into the kernel; callers
+/// mark their closure `#[inline(always)]` so its loops are compiled there too.
+///
+/// The results are bit-identical at every width: each lane does the same IEEE operations (Rust
+/// never fuses `a * b + c` into one rounding on its own), and every reduction here has a fixed
+/// order, [`LANES`] accumulators summed in index order, whatever the register width.
+#[inline(always)]
+pub fn vectorized<R>(kernel: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = pulp::x86::V3::try_new() {
+        return pulp::Simd::vectorize(simd, kernel);
+    }
+    kernel()
+}
+
 /// Lanes of the accumulators: wide enough for two AVX2 registers, so the sums vectorise.
-const LANES: usize = 16;
+pub const LANES: usize = 16;
 
 /// `(Σ_j x_j, Σ_j x_j ln x_j)` over `row`, with the `0 · ln 0 = 0` convention (subnormal
 /// entries, which contribute below 1e-36, count as zero).
+#[inline(always)]
 pub fn sum_and_x_ln_x(row: &[f32]) -> (f32, f32) {
     let mut sum = [0.0f32; LANES];
     let mut xlx = [0.0f32; LANES];
@@ -50,6 +69,7 @@ pub fn sum_and_x_ln_x(row: &[f32]) -> (f32, f32) {
 }
 
 /// `Σ_j x_j ln x_j` over the positive entries of `row`.
+#[inline(always)]
 pub fn sum_x_ln_x(row: &[f32]) -> f32 {
     sum_and_x_ln_x(row).1
 }
@@ -67,6 +87,7 @@ fn x_ln_x(x: f32) -> f32 {
 /// A row with no mass (all zeros, e.g. every visual token dropped) has no distribution to be
 /// concentrated; it is given the uniform maximum `ln n`, so it never looks focused (see
 /// `docs/method.md`). The result is clamped to `[0, ln n]` against rounding.
+#[inline(always)]
 pub fn normalized_entropy(row: &[f32]) -> f32 {
     let n = row.len();
     if n <= 1 {
@@ -120,6 +141,23 @@ mod tests {
     }
 
     proptest::proptest! {
+        /// The kernel compiled for the CPU's vector unit (AVX2 where present) and the baseline
+        /// build give the same bits.
+        #[test]
+        fn every_width_gives_the_same_bits(row in proptest::collection::vec(
+            proptest::prop_oneof![proptest::strategy::Just(0.0f32), 0.0f32..1.0, 1e-30f32..1e-20],
+            0..700,
+        )) {
+            let baseline = (normalized_entropy(&row), sum_and_x_ln_x(&row));
+            let wide = vectorized(
+                #[inline(always)]
+                || (normalized_entropy(&row), sum_and_x_ln_x(&row)),
+            );
+            proptest::prop_assert_eq!(baseline.0.to_bits(), wide.0.to_bits());
+            proptest::prop_assert_eq!(baseline.1.0.to_bits(), wide.1.0.to_bits());
+            proptest::prop_assert_eq!(baseline.1.1.to_bits(), wide.1.1.to_bits());
+        }
+
         #[test]
         fn entropy_is_bounded(row in proptest::collection::vec(0.0f32..1.0, 1..600)) {
             let h = normalized_entropy(&row);
