@@ -8,7 +8,7 @@ pub mod record;
 mod replayer;
 mod session;
 
-pub use query::{frames, observation, query_frames};
+pub use query::{as_frames, observation, query_frames};
 pub use record::{Chunk, EpisodeRecord, StepRecord};
 pub use replayer::Replayer;
 pub use session::{ReplayArgs, ReplayConfig, Session, check_fits};

@@ -23,7 +23,7 @@ use tvcache_methods::RouterConfig;
 use tvcache_runtime::PolicySession;
 use tvcache_types::{Capture, CaptureRequest, Retention, TextVisionAttention};
 
-use crate::replay::{ReplayArgs, Session, frames, observation, query_frames};
+use crate::replay::{ReplayArgs, Session, as_frames, observation, query_frames};
 use crate::util::files::write_file;
 
 /// Arguments of `eval`.
@@ -204,7 +204,7 @@ pub fn evaluate(session: &Session, retention: Retention) -> Result<PolicyReport>
             let ep = &ds.episodes[i];
             for t in 0..ep.len() {
                 let pixels = query_frames(ep, t, model)?;
-                let frames = frames(&pixels, model)?;
+                let frames = as_frames(&pixels, model)?;
                 let obs = observation(ep, t, &frames, model);
                 // Each frame on its own, as a first step: nothing is carried between queries.
                 own_session.reset();

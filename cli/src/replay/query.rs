@@ -16,7 +16,7 @@ pub fn query_frames(ep: &Episode, t: usize, model: &Vla) -> Result<Vec<Vec<u8>>>
 }
 
 /// The frames of [`query_frames`] as the runtime takes them.
-pub fn frames<'a>(pixels: &'a [Vec<u8>], model: &Vla) -> Result<Vec<Frame<'a>>> {
+pub fn as_frames<'a>(pixels: &'a [Vec<u8>], model: &Vla) -> Result<Vec<Frame<'a>>> {
     let (h, w) = model.config().grid.image_size();
     Ok(pixels
         .iter()

@@ -16,7 +16,7 @@ use tvcache_runtime::PolicySession;
 use tvcache_types::Retention;
 
 use crate::replay::proxy::{MatchRule, matches, normalized_l1};
-use crate::replay::query::{frames, observation, query_frames};
+use crate::replay::query::{as_frames, observation, query_frames};
 use crate::replay::{Chunk, EpisodeRecord, StepRecord};
 
 /// Replays episodes through one method.
@@ -64,7 +64,7 @@ impl Replayer {
         let mut chunks = Vec::with_capacity(ep.len().div_ceil(self.query_every));
         for t in (0..ep.len()).step_by(self.query_every) {
             let pixels = query_frames(ep, t, &model)?;
-            let frames = frames(&pixels, &model)?;
+            let frames = as_frames(&pixels, &model)?;
             let out = self.reference.step(&observation(ep, t, &frames, &model))?;
             chunks.push(out.actions);
             on_step();
@@ -96,7 +96,7 @@ impl Replayer {
         let mut steps = Vec::with_capacity(queries);
         for (q, t) in (0..ep.len()).step_by(self.query_every).enumerate() {
             let pixels = query_frames(ep, t, &model)?;
-            let frames = frames(&pixels, &model)?;
+            let frames = as_frames(&pixels, &model)?;
             let obs = observation(ep, t, &frames, &model);
             let out = self.session.step(&obs)?;
             let full_actions = match reference {

@@ -14,7 +14,7 @@ use tvcache_runtime::PolicySession;
 use tvcache_types::Plan;
 use tvcache_viz::PatchClass;
 
-use crate::replay::{frames, observation, query_frames};
+use crate::replay::{as_frames, observation, query_frames};
 
 /// What one control step decided, as executed.
 #[derive(Debug)]
@@ -54,7 +54,7 @@ pub fn trace(
             .and_then(|c| c.per_head(relevance))
             .cloned();
         let pixels = query_frames(ep, t, &model)?;
-        let frames = frames(&pixels, &model)?;
+        let frames = as_frames(&pixels, &model)?;
         let out = session.step(&observation(ep, t, &frames, &model))?;
         steps.push(Step {
             t,
