@@ -22,6 +22,7 @@ mod config;
 mod error;
 pub mod flops;
 mod init;
+pub mod kernels;
 mod llama;
 mod nn;
 mod planned;

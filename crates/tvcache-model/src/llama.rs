@@ -8,10 +8,13 @@
 use burn::module::Module;
 use burn::nn::{Linear, RmsNorm};
 use burn::tensor::activation::{silu, softmax};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use std::ops::Range;
+
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::config::LlamaConfig;
 use crate::init::Init;
+use crate::kernels;
 
 /// Multi-head self-attention with grouped key/value heads.
 #[derive(Module, Debug)]
@@ -128,26 +131,44 @@ pub(crate) fn apply_rope(x: Tensor<4>, cos: &Tensor<4>, sin: &Tensor<4>) -> Tens
     x * cos.clone() + rotated * sin.clone()
 }
 
-/// The additive attention mask: query `q` may see key `k` when `pos_k ≤ pos_q`, and a query at
-/// or after `bidirectional_from` sees every key (the action queries of OpenVLA-OFT's parallel
-/// decoding attend to everything and to each other).
+/// The attention mask, `true` where query `q` may *not* see key `k`: a query sees a key when
+/// `pos_k ≤ pos_q`, and a query at or after `bidirectional_from` sees every key (the action
+/// queries of OpenVLA-OFT's parallel decoding attend to everything and to each other).
 pub(crate) fn attention_mask(
     q_pos: &[usize],
     k_pos: &[usize],
     bidirectional_from: usize,
-) -> Vec<f32> {
+) -> Vec<bool> {
     let mut mask = Vec::with_capacity(q_pos.len() * k_pos.len());
     for &q in q_pos {
         let all = q >= bidirectional_from;
-        mask.extend(k_pos.iter().map(|&k| {
-            if all || k <= q {
-                0.0
-            } else {
-                f32::NEG_INFINITY
-            }
-        }));
+        mask.extend(k_pos.iter().map(|&k| !(all || k <= q)));
     }
     mask
+}
+
+/// A layer's attention mask ([`attention_mask`]) on the host, for the inference kernels, and as
+/// a `[1, 1, n_q, n_k]` tensor that broadcasts over batch and heads, for autodiff.
+#[derive(Debug, Clone)]
+pub(crate) struct Mask {
+    host: Vec<bool>,
+    tensor: Tensor<4, Bool>,
+}
+
+impl Mask {
+    pub(crate) fn new(
+        q_pos: &[usize],
+        k_pos: &[usize],
+        bidirectional_from: usize,
+        device: &Device,
+    ) -> Self {
+        let host = attention_mask(q_pos, k_pos, bidirectional_from);
+        let tensor = Tensor::from_data(
+            TensorData::new(host.clone(), [1, 1, q_pos.len(), k_pos.len()]),
+            device,
+        );
+        Mask { host, tensor }
+    }
 }
 
 /// A position list as an index tensor.
@@ -185,20 +206,101 @@ impl Attention {
         (q, k, v)
     }
 
-    /// Scaled dot-product attention of `q` over `k`/`v` under an additive `mask`, grouping the
-    /// query heads per key/value head so keys are never repeated. Returns the output before
-    /// `o_proj` and the attention probabilities.
+    /// Scaled dot-product attention of `q` over `k`/`v` under `mask`: the output before
+    /// `o_proj`, and the probabilities of the query rows `keep` on the host
+    /// (`[B, N_H, keep.len(), n_k]`, row-major) when asked. Off autodiff this runs the host kernel of `kernels.rs`; under autodiff, the
+    /// same computation as burn's differentiable ops ([`Attention::attend_explicit`]).
     ///
     /// # Shapes
-    /// - q: `[B, n_q, N_H, hd]`; k, v: `[B, N_KV, n_k, hd]`; mask: `[n_q, n_k]`
-    /// - returns `[B, n_q, N_H·hd]` and probabilities `[B, N_H, n_q, n_k]`
+    /// - q: `[B, n_q, N_H, hd]`; k, v: `[B, N_KV, n_k, hd]`; mask: `n_q × n_k`
+    /// - returns `[B, n_q, N_H·hd]` and `B·N_H·keep.len()·n_k` values
     pub fn attend(
         q: Tensor<4>,
         k: Tensor<4>,
         v: Tensor<4>,
-        mask: Tensor<2>,
+        mask: &Mask,
         cfg: &LlamaConfig,
-    ) -> (Tensor<3>, Tensor<4>) {
+        keep: Option<Range<usize>>,
+    ) -> (Tensor<3>, Option<Vec<f32>>) {
+        if q.device().is_autodiff() {
+            let probs = keep.as_ref().map(|rows| {
+                let q_rows = q.clone().narrow(1, rows.start, rows.len());
+                let mask_rows = mask.tensor.clone().narrow(2, rows.start, rows.len());
+                host_f32(Self::probabilities(q_rows, &k, &mask_rows, cfg))
+            });
+            return (Self::attend_explicit(q, k, v, &mask.tensor, cfg), probs);
+        }
+        let device = q.device();
+        let [b, n_q, heads, hd] = q.dims();
+        let n_k = k.dims()[2];
+        // [B, n_q, N_H, hd] → [B, N_H, n_q, hd]
+        let (q, k, v) = (host_f32(q.swap_dims(1, 2)), host_f32(k), host_f32(v));
+        let result = kernels::attention(&kernels::AttentionInput {
+            q: &q,
+            k: &k,
+            v: &v,
+            mask: &mask.host,
+            batch: b,
+            heads,
+            kv_heads: cfg.kv_heads,
+            n_q,
+            n_k,
+            hd,
+            keep: keep.clone(),
+        });
+        let out = Tensor::from_data(TensorData::new(result.out, [b, n_q, heads * hd]), &device);
+        (out, keep.map(|_| result.probs))
+    }
+
+    /// [`Attention::attend`] as separate differentiable ops, grouping the query heads per
+    /// key/value head so keys are never repeated.
+    ///
+    /// # Shapes
+    /// - q: `[B, n_q, N_H, hd]`; k, v: `[B, N_KV, n_k, hd]`; mask: `[1, 1, n_q, n_k]`
+    /// - returns `[B, n_q, N_H·hd]`
+    pub fn attend_explicit(
+        q: Tensor<4>,
+        k: Tensor<4>,
+        v: Tensor<4>,
+        mask: &Tensor<4, Bool>,
+        cfg: &LlamaConfig,
+    ) -> Tensor<3> {
+        let probs = Self::probabilities(q, &k, mask, cfg);
+        Self::attend_probabilities(probs, v, cfg)
+    }
+
+    /// The attention output from its probabilities: `probs · v` per head, heads concatenated.
+    ///
+    /// # Shapes
+    /// - probs: `[B, N_H, n_q, n_k]`; v: `[B, N_KV, n_k, hd]`
+    /// - returns `[B, n_q, N_H·hd]`
+    pub fn attend_probabilities(probs: Tensor<4>, v: Tensor<4>, cfg: &LlamaConfig) -> Tensor<3> {
+        let [b, _, n_q, n_k] = probs.dims();
+        let hd = v.dims()[3];
+        let (kv, g) = (cfg.kv_heads, cfg.group());
+        // [B, N_H, n_q, n_k] → [B, N_KV, G·n_q, n_k] → [B, N_KV, G·n_q, hd]
+        //   → [B, N_KV, G, n_q, hd] → [B, n_q, N_KV, G, hd] → [B, n_q, N_H·hd]
+        probs
+            .reshape([b, kv, g * n_q, n_k])
+            .matmul(v)
+            .reshape([b, kv, g, n_q, hd])
+            .permute([0, 3, 1, 2, 4])
+            .reshape([b, n_q, kv * g * hd])
+    }
+
+    /// The attention probabilities `softmax(q·kᵀ/√hd + mask)` of the queries `q` (any subset of
+    /// a layer's query rows, with the matching rows of its mask), grouping the query heads per
+    /// key/value head.
+    ///
+    /// # Shapes
+    /// - q: `[B, n_q, N_H, hd]`; k: `[B, N_KV, n_k, hd]`; mask: `[1, 1, n_q, n_k]`
+    /// - returns `[B, N_H, n_q, n_k]`
+    pub fn probabilities(
+        q: Tensor<4>,
+        k: &Tensor<4>,
+        mask: &Tensor<4, Bool>,
+        cfg: &LlamaConfig,
+    ) -> Tensor<4> {
         let [b, n_q, _, hd] = q.dims();
         let n_k = k.dims()[2];
         let (kv, g) = (cfg.kv_heads, cfg.group());
@@ -208,30 +310,30 @@ impl Attention {
             .permute([0, 2, 3, 1, 4])
             .reshape([b, kv, g * n_q, hd]);
         let scale = 1.0 / (hd as f64).sqrt();
-        // [B, N_KV, G·n_q, n_k] → [B, N_KV, G, n_q, n_k]
+        // [B, N_KV, G·n_q, n_k] → [B, N_H, n_q, n_k]
         let scores = q
-            .matmul(k.swap_dims(2, 3))
+            .matmul(k.clone().swap_dims(2, 3))
             .mul_scalar(scale)
-            .reshape([b, kv, g, n_q, n_k]);
-        let scores = scores + mask.reshape([1, 1, 1, n_q, n_k]);
-        let probs = softmax(scores, 4);
-        // [B, N_KV, G·n_q, hd] → [B, N_KV, G, n_q, hd] → [B, n_q, N_KV, G, hd] → [B, n_q, N_H·hd]
-        let out = probs
-            .clone()
-            .reshape([b, kv, g * n_q, n_k])
-            .matmul(v)
-            .reshape([b, kv, g, n_q, hd])
-            .permute([0, 3, 1, 2, 4])
-            .reshape([b, n_q, kv * g * hd]);
-        (out, probs.reshape([b, kv * g, n_q, n_k]))
+            .reshape([b, kv * g, n_q, n_k])
+            .mask_fill(mask.clone(), f32::NEG_INFINITY);
+        softmax(scores, 3)
     }
 }
 
 impl Mlp {
-    /// `down(silu(gate(x)) ⊙ up(x))`.
+    /// `down(silu(gate(x)) ⊙ up(x))`; off autodiff the gate is one host pass
+    /// ([`kernels::swiglu`]).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let gate = silu(self.gate_proj.forward(x.clone()));
-        self.down_proj.forward(gate * self.up_proj.forward(x))
+        let gate = self.gate_proj.forward(x.clone());
+        let up = self.up_proj.forward(x);
+        let gated = if gate.device().is_autodiff() {
+            silu(gate) * up
+        } else {
+            let (device, dims) = (gate.device(), gate.dims());
+            let values = kernels::swiglu(&host_f32(gate), &host_f32(up));
+            Tensor::from_data(TensorData::new(values, dims), &device)
+        };
+        self.down_proj.forward(gated)
     }
 }
 
@@ -307,21 +409,97 @@ impl Llama {
         positions: &[usize],
         bidirectional_from: usize,
     ) -> Tensor<3> {
-        let n = positions.len();
         let device = embeds.device();
         let pos = index_tensor(positions, &device);
         let (cos, sin) = self.rope.tables(&pos);
-        let mask = attention_mask(positions, positions, bidirectional_from);
-        let mask = Tensor::<2>::from_data(TensorData::new(mask, [n, n]), &device);
+        let mask = Mask::new(positions, positions, bidirectional_from, &device);
         let mut h = embeds;
         for layer in &self.layers {
             let x = layer.input_layernorm.forward(h.clone());
             let (q, k, v) = layer.self_attn.qkv(x, &self.config, &cos, &sin);
-            let (attn, _) = Attention::attend(q, k, v, mask.clone(), &self.config);
+            let (attn, _) = Attention::attend(q, k, v, &mask, &self.config, None);
             h = h + layer.self_attn.o_proj.forward(attn);
             let x = layer.post_attention_layernorm.forward(h.clone());
             h = h + layer.mlp.forward(x);
         }
         self.norm.forward(h)
+    }
+}
+
+/// A float tensor's values on the host, in row-major order. Every tensor of the backbone is
+/// `f32` (checkpoints are widened on load), so another dtype is a bug, not an input error.
+fn host_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .try_into_vec::<f32>()
+        .expect("the backbone computes in f32")
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Distribution;
+
+    use super::*;
+
+    fn close(a: Vec<f32>, b: Vec<f32>, what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert!((x - y).abs() < 1e-5, "{what}[{i}]: {x} vs {y}");
+        }
+    }
+
+    /// The host kernels against burn's differentiable ops, with grouped heads and a mask whose
+    /// action rows see everything.
+    #[test]
+    fn host_kernels_match_burns_ops() {
+        let device = Device::flex();
+        let cfg = LlamaConfig {
+            hidden: 48,
+            intermediate: 40,
+            layers: 1,
+            heads: 6,
+            kv_heads: 2,
+            head_dim: 8,
+            rms_eps: 1e-5,
+            rope_theta: 10_000.0,
+            max_positions: 64,
+            attention_bias: false,
+            mlp_bias: false,
+        };
+        let (n_q, n_k) = (13, 29);
+        let normal = Distribution::Normal(0.0, 1.0);
+        let q = Tensor::<4>::random([2, n_q, cfg.heads, cfg.head_dim], normal, &device);
+        let k = Tensor::<4>::random([2, cfg.kv_heads, n_k, cfg.head_dim], normal, &device);
+        let v = Tensor::<4>::random([2, cfg.kv_heads, n_k, cfg.head_dim], normal, &device);
+        let q_pos: Vec<usize> = (n_k - n_q..n_k).collect();
+        let k_pos: Vec<usize> = (0..n_k).collect();
+        let mask = Mask::new(&q_pos, &k_pos, n_k - 3, &device);
+        let keep = 2..7;
+        let (out, probs) = Attention::attend(
+            q.clone(),
+            k.clone(),
+            v.clone(),
+            &mask,
+            &cfg,
+            Some(keep.clone()),
+        );
+        let want = Attention::attend_explicit(q.clone(), k.clone(), v, &mask.tensor, &cfg);
+        close(host_f32(out), host_f32(want), "attention");
+        let q_rows = q.narrow(1, keep.start, keep.len());
+        let mask_rows = mask.tensor.clone().narrow(2, keep.start, keep.len());
+        let want = Attention::probabilities(q_rows, &k, &mask_rows, &cfg);
+        close(probs.expect("kept rows"), host_f32(want), "probabilities");
+
+        let mut init = Init::new(3);
+        let mlp = Mlp {
+            gate_proj: init.linear(cfg.hidden, cfg.intermediate, false, &device),
+            up_proj: init.linear(cfg.hidden, cfg.intermediate, false, &device),
+            down_proj: init.linear(cfg.intermediate, cfg.hidden, false, &device),
+        };
+        let x = Tensor::<3>::random([2, 5, cfg.hidden], normal, &device);
+        let gate = mlp.gate_proj.forward(x.clone());
+        let want = mlp
+            .down_proj
+            .forward(silu(gate) * mlp.up_proj.forward(x.clone()));
+        close(host_f32(mlp.forward(x)), host_f32(want), "mlp");
     }
 }

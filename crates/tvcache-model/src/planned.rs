@@ -7,14 +7,17 @@
 //! state carries only the computed rows, so every matmul shrinks with the number of computed
 //! tokens; the rows are re-gathered only at layers where some token's fate changes.
 
-use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
+use std::ops::Range;
+
+use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor};
 use ndarray::{Array2, Array3, ArrayView2};
 use tvcache_cache::{CacheLayout, CacheStore, EnforceReport};
+use tvcache_types::entropy::{sum_x_ln_x, vectorized};
 use tvcache_types::{CaptureRequest, Fate, LayerAttention, Plan, TokenLayout};
 
 use crate::ModelError;
 use crate::flops::{FlopCount, convention_layer_flops};
-use crate::llama::{Attention, Llama, attention_mask, index_tensor};
+use crate::llama::{Attention, Llama, Mask, index_tensor};
 
 /// Per-layer key/value tensors of every visual token, `[1, N_KV, L_v, hd]` each, post-RoPE.
 #[derive(Debug, Clone)]
@@ -92,7 +95,7 @@ struct Rows {
     keyed: Vec<usize>,
     cos: Tensor<4>,
     sin: Tensor<4>,
-    mask: Tensor<2>,
+    mask: Mask,
     computed_index: Option<Tensor<1, Int>>,
     keyed_index: Option<Tensor<1, Int>>,
 }
@@ -260,7 +263,10 @@ impl Llama {
                 )
             };
 
-            let (attn, probs) = Attention::attend(q, keys, values, r.mask.clone(), &cfg);
+            // The probabilities of only the query rows the probe reads.
+            let request = probe.request(l);
+            let keep = request.any().then(|| capture_rows(request, layout, n_c));
+            let (attn, probs) = Attention::attend(q, keys, values, &r.mask, &cfg, keep.clone());
             flops.matmul(Some(l), 2 * cfg.heads, n_q, cfg.head_dim, n_k);
             h = h + layer.self_attn.o_proj.forward(attn);
             flops.matmul(Some(l), 1, n_q, qd, d);
@@ -271,9 +277,10 @@ impl Llama {
             flops.queries[l] = n_q;
             flops.keys[l] = n_k;
 
-            let request = probe.request(l);
-            if request.any() {
-                let captured = capture(probs, request, layout, &r.keyed, n_c)?;
+            if let (Some(rows), Some(probs)) = (keep, probs) {
+                let captured = capture(
+                    &probs, rows.start, request, layout, &r.keyed, n_c, cfg.heads,
+                )?;
                 probe.after_layer(l, captured, plan)?;
             }
         }
@@ -317,8 +324,7 @@ impl Llama {
         };
         let (q_pos, k_pos) = (with(&computed), with(&keyed));
         let (cos, sin) = self.rope().tables(&index_tensor(&q_pos, device));
-        let mask = attention_mask(&q_pos, &k_pos, layout.action_range().start);
-        let mask = Tensor::from_data(TensorData::new(mask, [q_pos.len(), k_pos.len()]), device);
+        let mask = Mask::new(&q_pos, &k_pos, layout.action_range().start, device);
         let computed_index = (computed.len() < n).then(|| index_tensor(&computed, device));
         let keyed_index = (keyed.len() < n).then(|| index_tensor(&keyed, device));
         Rows {
@@ -390,57 +396,93 @@ fn update_slot(
     };
 }
 
-/// Copies the requested attention slices to the host, spreading keyed columns over `L_v`.
+/// The query rows whose attention `request` reads, in the layer's query order (BOS, `n_c`
+/// computed visual rows, text, proprio, action): the text rows for the per-head block and the
+/// head mean, the action rows for the action mean, every row for the full entropy.
+fn capture_rows(request: CaptureRequest, layout: &TokenLayout, n_c: usize) -> Range<usize> {
+    let text = layout.bos + n_c;
+    let action = text + layout.text + layout.proprio;
+    let end = action + layout.action;
+    if request.full_entropy {
+        return 0..end;
+    }
+    let start = if request.per_head || request.head_mean {
+        text
+    } else {
+        action
+    };
+    let end = if request.action_mean {
+        end
+    } else {
+        text + layout.text
+    };
+    start..end
+}
+
+/// The requested attention slices, keyed columns spread over `L_v`. `probs` holds the query
+/// rows from `first_row` on (see [`capture_rows`]) of every head, `[N_H, rows, n_k]`.
 fn capture(
-    probs: Tensor<4>,
+    probs: &[f32],
+    first_row: usize,
     request: CaptureRequest,
     layout: &TokenLayout,
     keyed: &[usize],
     n_c: usize,
+    heads: usize,
 ) -> Result<LayerAttention, ModelError> {
-    let [_, heads, _, _] = probs.dims();
     let n_keyed = keyed.len();
-    let full = request.full_entropy.then(|| probs.clone());
-    let text_row = layout.bos + n_c;
+    let n_k = layout.bos + n_keyed + layout.text + layout.proprio + layout.action;
+    let rows = probs.len() / (heads * n_k).max(1);
+    if probs.len() != heads * rows * n_k {
+        return Err(ModelError::Shape {
+            what: "captured attention",
+            got: format!("{} values", probs.len()),
+            expected: format!("{heads} heads × rows × {n_k} keys"),
+        });
+    }
+    let text_row = layout.bos + n_c - first_row;
     let action_row = text_row + layout.text + layout.proprio;
-    // [1, N_H, n_q, n_k] → the visual key columns [1, N_H, n_q, n_keyed]
-    let vis = probs.narrow(3, layout.bos, n_keyed);
-    let probs = full;
-    let text = || vis.clone().narrow(2, text_row, layout.text);
-    let spread = |data: &[f32], rows: usize| -> Array2<f32> {
-        let mut out = Array2::<f32>::zeros((rows, layout.visual));
-        for r in 0..rows {
-            for (c, &j) in keyed.iter().enumerate() {
-                out[[r, j]] = data[r * n_keyed + c];
+    // Row `row` of head `h`, its visual key columns.
+    let visual = |h: usize, row: usize| -> &[f32] {
+        let at = (h * rows + row) * n_k + layout.bos;
+        &probs[at..at + n_keyed]
+    };
+    // Rows `first..first + count` averaged over the heads (summed in head order, then divided).
+    let head_mean = |first: usize, count: usize| -> Array2<f32> {
+        let mut out = Array2::<f32>::zeros((count, layout.visual));
+        for r in 0..count {
+            let mut sums = vec![0.0f32; n_keyed];
+            for h in 0..heads {
+                for (s, &p) in sums.iter_mut().zip(visual(h, first + r)) {
+                    *s += p;
+                }
+            }
+            for (&j, s) in keyed.iter().zip(sums) {
+                out[[r, j]] = s / heads as f32;
             }
         }
         out
     };
     let mut captured = LayerAttention::default();
     if request.per_head {
-        let data = host(text(), "per-head attention")?;
         let mut out = Array3::<f32>::zeros((heads, layout.text, layout.visual));
-        for n in 0..heads {
-            let block = spread(
-                &data[n * layout.text * n_keyed..(n + 1) * layout.text * n_keyed],
-                layout.text,
-            );
-            out.index_axis_mut(ndarray::Axis(0), n).assign(&block);
+        for h in 0..heads {
+            for r in 0..layout.text {
+                for (&j, &p) in keyed.iter().zip(visual(h, text_row + r)) {
+                    out[[h, r, j]] = p;
+                }
+            }
         }
         captured.per_head = Some(out);
     }
     if request.head_mean {
-        captured.head_mean = Some(spread(
-            &host(text().mean_dim(1), "head-mean attention")?,
-            layout.text,
-        ));
+        captured.head_mean = Some(head_mean(text_row, layout.text));
     }
     if request.action_mean {
-        let rows = vis.narrow(2, action_row, layout.action).mean_dim(1);
-        captured.action_mean = Some(spread(&host(rows, "action attention")?, layout.action));
+        captured.action_mean = Some(head_mean(action_row, layout.action));
     }
-    if let Some(probs) = probs {
-        captured.full_entropy = Some(full_attention_entropy(probs)?);
+    if request.full_entropy {
+        captured.full_entropy = Some(full_attention_entropy(probs, heads, rows, n_k));
     }
     Ok(captured)
 }
@@ -451,19 +493,27 @@ fn capture(
 /// zero entries contribute nothing (VLA-Cache adds 1e-10 inside the logarithm to the same end).
 ///
 /// # Shapes
-/// - probs: `[1, N_H, n_q, n_k]` → one number
-pub fn full_attention_entropy(probs: Tensor<4>) -> Result<f32, ModelError> {
-    let mean = probs.mean_dim(1);
-    let terms = mean.clone() * mean.clamp_min(1e-30).log();
-    let entropy = terms.sum_dim(3).neg().mean();
-    host(entropy, "attention entropy")?
-        .first()
-        .copied()
-        .ok_or_else(|| ModelError::Shape {
-            what: "attention entropy",
-            got: "no value".into(),
-            expected: "one value".into(),
-        })
+/// - probs: `[N_H, n_q, n_k]`, every query row of the layer → one number
+pub fn full_attention_entropy(probs: &[f32], heads: usize, rows: usize, keys: usize) -> f32 {
+    if rows == 0 || heads == 0 {
+        return 0.0;
+    }
+    let mut mean = vec![0.0f32; keys];
+    let mut total = 0.0f64;
+    for q in 0..rows {
+        mean.fill(0.0);
+        for h in 0..heads {
+            let at = (h * rows + q) * keys;
+            for (m, &p) in mean.iter_mut().zip(&probs[at..at + keys]) {
+                *m += p;
+            }
+        }
+        for m in mean.iter_mut() {
+            *m /= heads as f32;
+        }
+        total -= f64::from(vectorized(|| sum_x_ln_x(&mean)));
+    }
+    (total / rows as f64) as f32
 }
 
 /// A tensor's values on the host, as `f32`; `what` names it in the error.

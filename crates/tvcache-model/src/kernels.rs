@@ -1,0 +1,556 @@
+//! Host kernels of the inference forward: attention (scores, mask, softmax, value product, and
+//! the probabilities of chosen query rows) and the SwiGLU gate `silu(g) ⊙ u`.
+//!
+//! burn-flex runs the exponential of softmax and SiLU as a scalar libm call per element and its
+//! fused attention as one small `gemm` pair per head; at this repository's sizes (hd = 12–32,
+//! a few hundred tokens) that is most of a forward. These kernels work on the tensors' host
+//! data instead, loop over keys in blocks the compiler vectorises, take the exponential from a
+//! branch-free polynomial ([`exp`]) and spread the heads over burn-flex's own thread pool.
+//! Autodiff never comes here: training differentiates burn's ops (`llama.rs`).
+//!
+//! **Bit-identical at every vector width.** The loops run compiled for AVX2 + FMA where the CPU
+//! has it and for the SSE2 baseline elsewhere ([`vectorized`]). Every product-sum is a chain of
+//! fused multiply-adds (`f32::mul_add`, one rounding, the same in hardware and in libm) in a
+//! fixed order: a score accumulates over the head dimension in order; a value-product and a
+//! softmax sum accumulate in [`LANES`] partial sums, element `j` into lane `j mod LANES`, added
+//! in lane order. No result depends on how many lanes a register holds, so every CPU gives the
+//! same numbers and `reproduce --check` can compare them exactly.
+
+use std::ops::Range;
+
+use pulp::{Scalar, Simd, WithSimd};
+use tvcache_types::entropy::{LANES, vectorized};
+
+/// Query rows per block: the scores of a block share every load of the keys.
+const ROWS: usize = 4;
+
+/// `e^x` for `f32`, branch-free and vectorisable; relative error below 3e-7 (a few ulp).
+///
+/// Splits `x = n·ln 2 + r`, `|r| ≤ ln 2 / 2`, with `n` rounded to nearest by adding
+/// `1.5·2²³` (which leaves `n` in the low bits of the sum), evaluates `e^r` by a degree-6
+/// polynomial in Horner form (Cephes' `expf` minimax coefficients; the last is ½ in `f32`), and
+/// scales by `2ⁿ` through the exponent bits. Below −87.3 the result is 0 (also for −∞, a masked
+/// score); above 88 it stays at `e^88 ≈ 1.65e38`.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 in two parts, so n·LN2_HI is exact for |n| ≤ 2⁸.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const SHIFT: f32 = 12_582_912.0;
+    const LOW: f32 = -87.3;
+    const HIGH: f32 = 88.0;
+    let c = x.clamp(LOW, HIGH);
+    let shifted = c * LOG2_E + SHIFT;
+    let n = shifted - SHIFT;
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, c));
+    let mut p = 1.987_569_1e-4_f32;
+    p = p.mul_add(r, 1.398_199_9e-3);
+    p = p.mul_add(r, 8.333_452e-3);
+    p = p.mul_add(r, 4.166_579_6e-2);
+    p = p.mul_add(r, 1.666_666_5e-1);
+    p = p.mul_add(r, 0.5);
+    let y = (p * r).mul_add(r, r) + 1.0;
+    // 2ⁿ, n ∈ [−126, 127] read from the shifted sum's low bits, as an exponent field; the
+    // integer arithmetic wraps nowhere in that range.
+    let n_bits = shifted.to_bits().wrapping_sub(SHIFT.to_bits());
+    let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
+    if x < LOW { 0.0 } else { y * scale }
+}
+
+/// The SwiGLU gate `silu(g)·u = g·σ(g)·u`, `σ(g) = 1 / (1 + e^(−g))`, element by element.
+pub fn swiglu(gate: &[f32], up: &[f32]) -> Vec<f32> {
+    debug_assert_eq!(gate.len(), up.len());
+    let mut out = vec![0.0f32; gate.len()];
+    vectorized(
+        #[inline(always)]
+        || {
+            for ((o, &g), &u) in out.iter_mut().zip(gate).zip(up) {
+                *o = g / (1.0 + exp(-g)) * u;
+            }
+        },
+    );
+    out
+}
+
+/// One attention call: queries, keys and values of every head, the mask, and which query rows'
+/// probabilities to keep.
+#[derive(Debug, Clone)]
+pub struct AttentionInput<'a> {
+    /// `[B, N_H, n_q, hd]`.
+    pub q: &'a [f32],
+    /// `[B, N_KV, n_k, hd]`.
+    pub k: &'a [f32],
+    /// `[B, N_KV, n_k, hd]`.
+    pub v: &'a [f32],
+    /// `[n_q, n_k]`, `true` where the query may not see the key; the same for every head.
+    pub mask: &'a [bool],
+    /// Batch `B`.
+    pub batch: usize,
+    /// Query heads `N_H`.
+    pub heads: usize,
+    /// Key/value heads `N_KV` (query head `h` reads key/value head `h / (N_H / N_KV)`).
+    pub kv_heads: usize,
+    /// Query rows `n_q`.
+    pub n_q: usize,
+    /// Keys `n_k`.
+    pub n_k: usize,
+    /// Head dimension `hd`.
+    pub hd: usize,
+    /// The query rows whose probabilities are returned.
+    pub keep: Option<Range<usize>>,
+}
+
+/// What [`attention`] returns.
+#[derive(Debug, Clone)]
+pub struct AttentionOutput {
+    /// `softmax(q·kᵀ/√hd + mask)·v`, heads concatenated: `[B, n_q, N_H·hd]`.
+    pub out: Vec<f32>,
+    /// The probabilities of the kept rows, `[B, N_H, keep.len(), n_k]`; empty without `keep`.
+    pub probs: Vec<f32>,
+}
+
+/// Keys are padded to a multiple of this: two registers of the widest vector unit (AVX-512's
+/// 16 lanes), and a whole number of [`LANES`] blocks.
+const KEY_PAD: usize = 32;
+
+/// Scaled dot-product attention with grouped key/value heads (keys are never repeated), the
+/// `(batch, head)` pairs spread over the thread pool.
+pub fn attention(input: &AttentionInput<'_>) -> AttentionOutput {
+    attention_on(input, Width::Widest)
+}
+
+/// Which vector unit the kernels are compiled for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Width {
+    /// AVX2 + FMA where the CPU has it.
+    Widest,
+    /// The baseline (SSE2 on x86-64), for the tests that compare the two.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Baseline,
+}
+
+fn attention_on(input: &AttentionInput<'_>, width: Width) -> AttentionOutput {
+    let &AttentionInput {
+        batch,
+        heads,
+        kv_heads,
+        n_q,
+        n_k,
+        hd,
+        ..
+    } = input;
+    let keep = input.keep.clone().unwrap_or(0..0);
+    let group = heads / kv_heads;
+    // Padded keys are masked and their keys and values zero.
+    let n_kp = n_k.div_ceil(KEY_PAD) * KEY_PAD;
+    // The mask as an additive term, −∞ where masked or padded: `s·scale + m` in one rounding
+    // is `s·scale` where `m = 0` and −∞ where `m = −∞`.
+    let mut mask = vec![f32::NEG_INFINITY; n_q * n_kp];
+    for (row, seen) in mask
+        .chunks_exact_mut(n_kp)
+        .zip(input.mask.chunks_exact(n_k))
+    {
+        for (m, &hidden) in row.iter_mut().zip(seen) {
+            *m = if hidden { f32::NEG_INFINITY } else { 0.0 };
+        }
+    }
+    // Every key/value head transposed to [hd, n_kp] once, shared by its group.
+    let transposed: Vec<(Vec<f32>, Vec<f32>)> = on_pool(batch * kv_heads, |bk| {
+        let at = bk * n_k * hd;
+        (
+            transpose_padded(&input.k[at..at + n_k * hd], n_k, hd, n_kp),
+            transpose_padded(&input.v[at..at + n_k * hd], n_k, hd, n_kp),
+        )
+    });
+    let scale = 1.0 / (hd as f32).sqrt();
+    let per_head: Vec<(Vec<f32>, Vec<f32>)> = on_pool(batch * heads, |bh| {
+        let (b, h) = (bh / heads, bh % heads);
+        let (kt, vt) = &transposed[b * kv_heads + h / group];
+        let at = bh * n_q * hd;
+        let head = Head {
+            q: &input.q[at..at + n_q * hd],
+            kt,
+            vt,
+            mask: &mask,
+            n_q,
+            n_k,
+            n_kp,
+            hd,
+            scale,
+            keep: keep.clone(),
+        };
+        dispatch(head, width)
+    });
+    // [B, N_H, n_q, hd] per head → [B, n_q, N_H·hd]
+    let mut out = vec![0.0f32; batch * n_q * heads * hd];
+    let mut probs = Vec::with_capacity(batch * heads * keep.len() * n_k);
+    for (bh, (o, p)) in per_head.into_iter().enumerate() {
+        let (b, h) = (bh / heads, bh % heads);
+        for i in 0..n_q {
+            let dst = (b * n_q + i) * heads * hd + h * hd;
+            out[dst..dst + hd].copy_from_slice(&o[i * hd..(i + 1) * hd]);
+        }
+        probs.extend_from_slice(&p);
+    }
+    AttentionOutput { out, probs }
+}
+
+/// Runs `op` compiled for AVX2 + FMA where the CPU has it and `width` allows, else for the
+/// baseline.
+#[inline(always)]
+fn dispatch<Op: WithSimd>(op: Op, width: Width) -> Op::Output {
+    #[cfg(target_arch = "x86_64")]
+    if width == Width::Widest
+        && let Some(simd) = pulp::x86::V3::try_new()
+    {
+        return Simd::vectorize(simd, op);
+    }
+    Simd::vectorize(Scalar::new(), op)
+}
+
+/// `f(i)` for `i < n`, in order, on rayon's global pool: the one burn-flex runs its kernels
+/// on, so the two never oversubscribe the cores.
+fn on_pool<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+    use rayon::prelude::*;
+    (0..n).into_par_iter().map(f).collect()
+}
+
+/// `[n, hd]` rows → `[hd, n_p]` columns, zero beyond `n`.
+fn transpose_padded(x: &[f32], n: usize, hd: usize, n_p: usize) -> Vec<f32> {
+    let mut t = vec![0.0f32; hd * n_p];
+    for j in 0..n {
+        for d in 0..hd {
+            t[d * n_p + j] = x[j * hd + d];
+        }
+    }
+    t
+}
+
+/// One head's attention.
+struct Head<'a> {
+    /// `[n_q, hd]`.
+    q: &'a [f32],
+    /// `[hd, n_kp]`.
+    kt: &'a [f32],
+    /// `[hd, n_kp]`.
+    vt: &'a [f32],
+    /// `[n_q, n_kp]`, additive.
+    mask: &'a [f32],
+    n_q: usize,
+    n_k: usize,
+    n_kp: usize,
+    hd: usize,
+    scale: f32,
+    keep: Range<usize>,
+}
+
+impl WithSimd for Head<'_> {
+    /// The head's output `[n_q, hd]` and the probabilities of the `keep` rows `[len, n_k]`.
+    type Output = (Vec<f32>, Vec<f32>);
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) -> Self::Output {
+        let (n_q, n_k, n_kp, hd) = (self.n_q, self.n_k, self.n_kp, self.hd);
+        let mut out = vec![0.0f32; n_q * hd];
+        let mut probs = vec![0.0f32; self.keep.len() * n_k];
+        let mut scores = vec![0.0f32; ROWS * n_kp];
+        let mut i = 0;
+        while i < n_q {
+            let rows = (n_q - i).min(ROWS);
+            if rows == ROWS {
+                self.block::<S, ROWS>(simd, i, &mut scores, &mut out);
+            } else {
+                for r in 0..rows {
+                    self.block::<S, 1>(simd, i + r, &mut scores[r * n_kp..], &mut out);
+                }
+            }
+            for r in 0..rows {
+                if self.keep.contains(&(i + r)) {
+                    let at = (i + r - self.keep.start) * n_k;
+                    probs[at..at + n_k].copy_from_slice(&scores[r * n_kp..r * n_kp + n_k]);
+                }
+            }
+            i += rows;
+        }
+        (out, probs)
+    }
+}
+
+impl Head<'_> {
+    /// Rows `first..first + R`: their probabilities into `scores[r·n_kp..]`, their outputs
+    /// into `out`.
+    #[inline(always)]
+    fn block<S: Simd, const R: usize>(
+        &self,
+        simd: S,
+        first: usize,
+        scores: &mut [f32],
+        out: &mut [f32],
+    ) {
+        let (hd, n_kp) = (self.hd, self.n_kp);
+        let w = S::F32_LANES;
+        let (kt, _) = S::as_simd_f32s(self.kt);
+        let (vt, _) = S::as_simd_f32s(self.vt);
+        let row_regs = n_kp / w;
+        let q: [&[f32]; R] = std::array::from_fn(|r| &self.q[(first + r) * hd..][..hd]);
+        let zero = simd.splat_f32s(0.0);
+        // Scores, two registers of keys at a time: the R × 2 sums stay in registers over the
+        // head dimension, each a chain of FMAs in the order of d.
+        for jc in (0..row_regs).step_by(2) {
+            let mut acc = [[zero; 2]; R];
+            for d in 0..hd {
+                let k0 = kt[d * row_regs + jc];
+                let k1 = kt[d * row_regs + jc + 1];
+                for r in 0..R {
+                    let qd = simd.splat_f32s(q[r][d]);
+                    acc[r][0] = simd.mul_add_f32s(qd, k0, acc[r][0]);
+                    acc[r][1] = simd.mul_add_f32s(qd, k1, acc[r][1]);
+                }
+            }
+            for (r, sums) in acc.iter().enumerate() {
+                let (row, _) = S::as_mut_simd_f32s(&mut scores[r * n_kp..(r + 1) * n_kp]);
+                row[jc] = sums[0];
+                row[jc + 1] = sums[1];
+            }
+        }
+        for r in 0..R {
+            let mask = &self.mask[(first + r) * n_kp..(first + r + 1) * n_kp];
+            softmax(&mut scores[r * n_kp..(r + 1) * n_kp], mask, self.scale);
+        }
+        // Values: out[r][d] = Σ_j p[r][j]·v[j][d] in LANES partial sums (key j into sum
+        // j mod LANES), `LANES / w` registers per sum set.
+        let regs = LANES / w;
+        for d in 0..hd {
+            let mut acc = [[zero; LANES]; R];
+            for jc in (0..row_regs).step_by(regs) {
+                for r in 0..R {
+                    let (p, _) = S::as_simd_f32s(&scores[r * n_kp..(r + 1) * n_kp]);
+                    for k in 0..regs {
+                        acc[r][k] =
+                            simd.mul_add_f32s(p[jc + k], vt[d * row_regs + jc + k], acc[r][k]);
+                    }
+                }
+            }
+            for (r, sums) in acc.iter().enumerate() {
+                let mut lanes = [0.0f32; LANES];
+                let (lane_regs, _) = S::as_mut_simd_f32s(&mut lanes);
+                lane_regs.copy_from_slice(&sums[..regs]);
+                out[(first + r) * hd + d] = lane_sum(&lanes);
+            }
+        }
+    }
+}
+
+/// One row's scores → probabilities, in place: `s·scale + m` (the additive mask), `e^(s − max)`,
+/// normalised; the sum in [`LANES`] partial sums. A row that sees no key is all zeros.
+#[inline(always)]
+fn softmax(row: &mut [f32], mask: &[f32], scale: f32) {
+    let mut max = [f32::NEG_INFINITY; LANES];
+    for (chunk, m) in row.chunks_exact_mut(LANES).zip(mask.chunks_exact(LANES)) {
+        for l in 0..LANES {
+            let v = chunk[l].mul_add(scale, m[l]);
+            chunk[l] = v;
+            max[l] = max[l].max(v);
+        }
+    }
+    let max = max.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    if max == f32::NEG_INFINITY {
+        row.fill(0.0);
+        return;
+    }
+    let mut sum = [0.0f32; LANES];
+    for chunk in row.chunks_exact_mut(LANES) {
+        for l in 0..LANES {
+            let e = exp(chunk[l] - max);
+            chunk[l] = e;
+            sum[l] += e;
+        }
+    }
+    let inv = 1.0 / lane_sum(&sum);
+    for s in row.iter_mut() {
+        *s *= inv;
+    }
+}
+
+/// The LANES partial sums added in lane order.
+#[inline(always)]
+fn lane_sum(acc: &[f32; LANES]) -> f32 {
+    acc.iter().fold(0.0, |s, &x| s + x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_libm() {
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (fast, exact) = (exp(x), x.exp());
+            assert!(
+                (fast - exact).abs() <= 3e-7 * exact,
+                "exp({x}): {fast} vs {exact}"
+            );
+            x += 0.0137;
+        }
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp(-100.0), 0.0);
+        assert!(exp(100.0) > 1.6e38);
+        assert_eq!(exp(0.0), 1.0);
+    }
+
+    /// The straightforward attention in f64: per head, per row.
+    fn reference(input: &AttentionInput<'_>) -> Vec<f64> {
+        let (b_n, h_n, n_q, n_k, hd) = (input.batch, input.heads, input.n_q, input.n_k, input.hd);
+        let g = h_n / input.kv_heads;
+        let mut out = vec![0.0; b_n * n_q * h_n * hd];
+        for b in 0..b_n {
+            for h in 0..h_n {
+                let kvh = b * input.kv_heads + h / g;
+                for i in 0..n_q {
+                    let q = &input.q[((b * h_n + h) * n_q + i) * hd..][..hd];
+                    let s: Vec<f64> = (0..n_k)
+                        .map(|j| {
+                            let k = &input.k[(kvh * n_k + j) * hd..][..hd];
+                            let dot: f64 = (0..hd).map(|d| q[d] as f64 * k[d] as f64).sum();
+                            if input.mask[i * n_k + j] {
+                                f64::NEG_INFINITY
+                            } else {
+                                dot / (hd as f64).sqrt()
+                            }
+                        })
+                        .collect();
+                    let max = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|&x| (x - max).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for d in 0..hd {
+                        let o: f64 = (0..n_k)
+                            .map(|j| e[j] / z * input.v[(kvh * n_k + j) * hd + d] as f64)
+                            .sum();
+                        out[(b * n_q + i) * h_n * hd + h * hd + d] = o;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                let x = (i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed);
+                (x >> 8) as f32 / (1u32 << 24) as f32 * 4.0 - 2.0
+            })
+            .collect()
+    }
+
+    fn check(batch: usize, heads: usize, kv_heads: usize, n_q: usize, n_k: usize, hd: usize) {
+        let q = values(batch * heads * n_q * hd, 1);
+        let k = values(batch * kv_heads * n_k * hd, 2);
+        let v = values(batch * kv_heads * n_k * hd, 3);
+        // Causal over the last n_q keys, plus every seventh key hidden from everyone.
+        let mask: Vec<bool> = (0..n_q * n_k)
+            .map(|x| {
+                let (i, j) = (x / n_k, x % n_k);
+                j > i + (n_k - n_q) || (j % 7 == 3 && j != 0)
+            })
+            .collect();
+        let input = AttentionInput {
+            q: &q,
+            k: &k,
+            v: &v,
+            mask: &mask,
+            batch,
+            heads,
+            kv_heads,
+            n_q,
+            n_k,
+            hd,
+            keep: Some(1..n_q.min(4)),
+        };
+        let got = attention(&input);
+        let want = reference(&input);
+        for (i, (&g, &w)) in got.out.iter().zip(&want).enumerate() {
+            assert!((g as f64 - w).abs() < 1e-5, "out[{i}]: {g} vs {w}");
+        }
+        // Kept probabilities: rows sum to one, masked keys are zero.
+        let kept = n_q.min(4) - 1;
+        assert_eq!(got.probs.len(), batch * heads * kept * n_k);
+        for (r, row) in got.probs.chunks(n_k).enumerate() {
+            let i = 1 + r % kept;
+            let sum: f32 = row.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-5, "row {r} sums to {sum}");
+            for j in 0..n_k {
+                if mask[i * n_k + j] {
+                    assert_eq!(row[j], 0.0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_width_gives_the_same_bits() {
+        let (heads, kv_heads, n_q, n_k, hd) = (4, 2, 23, 45, 12);
+        let q = values(heads * n_q * hd, 4);
+        let k = values(kv_heads * n_k * hd, 5);
+        let v = values(kv_heads * n_k * hd, 6);
+        let mask: Vec<bool> = (0..n_q * n_k).map(|x| x % n_k > x / n_k + 22).collect();
+        let input = AttentionInput {
+            q: &q,
+            k: &k,
+            v: &v,
+            mask: &mask,
+            batch: 1,
+            heads,
+            kv_heads,
+            n_q,
+            n_k,
+            hd,
+            keep: Some(0..n_q),
+        };
+        let (wide, base) = (
+            attention_on(&input, Width::Widest),
+            attention_on(&input, Width::Baseline),
+        );
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&wide.out), bits(&base.out));
+        assert_eq!(bits(&wide.probs), bits(&base.probs));
+        let gate = values(1000, 7);
+        let plain: Vec<f32> = gate
+            .iter()
+            .zip(&q)
+            .map(|(&g, &u)| g / (1.0 + exp(-g)) * u)
+            .collect();
+        assert_eq!(bits(&swiglu(&gate, &q[..1000])), bits(&plain));
+    }
+
+    #[test]
+    fn attention_matches_the_definition() {
+        check(1, 8, 8, 37, 37, 12);
+        check(2, 4, 2, 5, 19, 32);
+        check(1, 6, 1, 16, 33, 8);
+        check(1, 2, 2, 1, 1, 4);
+    }
+
+    #[test]
+    fn a_row_that_sees_nothing_is_zero() {
+        let (q, k, v) = (vec![1.0; 4], vec![1.0; 8], vec![1.0; 8]);
+        let mask = vec![true, true];
+        let got = attention(&AttentionInput {
+            q: &q,
+            k: &k,
+            v: &v,
+            mask: &mask,
+            batch: 1,
+            heads: 1,
+            kv_heads: 1,
+            n_q: 1,
+            n_k: 2,
+            hd: 4,
+            keep: Some(0..1),
+        });
+        assert_eq!(got.out, vec![0.0; 4]);
+        assert_eq!(got.probs, vec![0.0; 2]);
+    }
+}
