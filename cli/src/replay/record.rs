@@ -12,6 +12,8 @@ pub struct StepRecord {
     /// Model latency (embedding, planned forward, action head), ms, without the pruning
     /// decisions made inside the step.
     pub model_ms: f64,
+    /// Of `model_ms`, the time spent assembling the attention the method reads, ms.
+    pub capture_ms: f64,
     /// Routing latency by component, ms. A pruning baseline's decisions (DivPrune's before the
     /// backbone, FastV's and SparseVLM's inside the forward) count as token selection, and in
     /// the total.
@@ -110,6 +112,7 @@ impl StepRecord {
         StepRecord {
             t,
             model_ms: out.timings.model.as_secs_f64() * 1e3,
+            capture_ms: out.timings.capture.as_secs_f64() * 1e3,
             routing_ms: out.timings.routing.into(),
             flops: out.flops.total(),
             flops_convention: out.flops.convention_total(),

@@ -61,6 +61,10 @@ pub struct Timing {
     /// Model-only latency: mean, p50, p95.
     #[serde(deserialize_with = "numbers")]
     pub model_ms: [f64; 3],
+    /// Of the model latency, the mean time spent assembling the attention the method reads
+    /// (absent from results written before it was measured: NaN).
+    #[serde(default = "not_measured", deserialize_with = "number")]
+    pub capture_ms: f64,
     /// Control frequency 1 / mean end-to-end latency, Hz.
     #[serde(deserialize_with = "number")]
     pub control_hz: f64,
@@ -68,6 +72,11 @@ pub struct Timing {
     /// reuse-layer selection, bookkeeping, total.
     #[serde(deserialize_with = "numbers")]
     pub routing_ms: [f64; 6],
+}
+
+/// A figure a results file does not hold.
+fn not_measured() -> f64 {
+    f64::NAN
 }
 
 /// A number, or NaN for the `null` serde_json writes for one.
@@ -135,6 +144,7 @@ pub fn timing(episodes: &[EpisodeRecord]) -> Timing {
         .map(|s| s.model_ms + s.routing_ms.total)
         .collect();
     let model: Vec<f64> = steps.iter().map(|s| s.model_ms).collect();
+    let capture: Vec<f64> = steps.iter().map(|s| s.capture_ms).collect();
     let three = |v: &[f64]| -> [f64; 3] {
         [
             mean(v).unwrap_or(f64::NAN),
@@ -157,6 +167,7 @@ pub fn timing(episodes: &[EpisodeRecord]) -> Timing {
         measured: steps.len(),
         latency_ms: latency,
         model_ms: three(&model),
+        capture_ms: mean(&capture).unwrap_or(f64::NAN),
         control_hz: 1e3 / latency[0],
         routing_ms: routing,
     }
@@ -193,6 +204,7 @@ mod tests {
         StepRecord {
             t: 0,
             model_ms: 1.0,
+            capture_ms: 0.0,
             routing_ms: RoutingMs::default(),
             flops: 2_000_000_000,
             flops_convention: 1e9,

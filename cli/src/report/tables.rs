@@ -202,6 +202,8 @@ fn main_timing(entries: &[&Entry]) -> Table {
         "Control (Hz)",
         "× vs vanilla (Hz)",
         "Routing (ms)",
+        "Capture (ms)",
+        "Capture (% of vanilla)",
     ]
     .map(String::from)
     .to_vec();
@@ -218,12 +220,16 @@ fn main_timing(entries: &[&Entry]) -> Table {
             r.push(num(t.control_hz, 2));
             r.push(base.map_or_else(String::new, |b| ratio(t.control_hz, b.control_hz)));
             r.push(num(t.routing_ms[5], 3));
+            r.push(num(t.capture_ms, 3));
+            r.push(base.map_or_else(String::new, |b| {
+                num(100.0 * t.capture_ms / b.latency_ms[0], 1)
+            }));
             r
         })
         .collect();
     let mut notes = vec![
         format!(
-            "Latency: end-to-end (routing + model) per query, mean over the queries after the first {WARMUP_QUERIES}, with p50 and p95; × = Vanilla's / the method's. Control (Hz) = 1000 / mean latency; × = the method's / Vanilla's."
+            "Latency: end-to-end (routing + model) per query, mean over the queries after the first {WARMUP_QUERIES}, with p50 and p95; × = Vanilla's / the method's. Control (Hz) = 1000 / mean latency; × = the method's / Vanilla's. Capture: of the model time, what assembling the attention the method reads costs (the per-head block, head means or VLA-Cache's full entropy, from the probabilities the attention kernel keeps for those rows), mean per query and as a share of Vanilla's latency."
         ),
         "Measured on one machine, one run: not checked by `cargo xtask reproduce --check`."
             .to_owned(),
@@ -432,6 +438,7 @@ mod tests {
                     measured: 10,
                     latency_ms: [ms; 3],
                     model_ms: [ms; 3],
+                    capture_ms: 0.0,
                     control_hz: 1e3 / ms,
                     routing_ms: [0.0; 6],
                 },

@@ -124,13 +124,10 @@ struct Measured {
     rows: usize,
 }
 
-fn measure(setup: &Setup, embeds: &Tensor<2>, device: &Device) -> Vec<Measured> {
+fn measure(setup: &Setup, embeds: &Tensor<2>) -> Vec<Measured> {
     let cfg = *setup.model.config();
     let layout = &setup.layout;
-    let mut cache = setup
-        .model
-        .new_cache(layout.visual, None, device)
-        .expect("cache");
+    let mut cache = setup.model.new_cache(layout.visual, None).expect("cache");
     let mut out = Vec::new();
     for (name, plan) in plans(cfg.layers, layout.visual) {
         // Fill the cache with a full step so every reuse can be served.
@@ -337,7 +334,7 @@ fn main() {
     };
     for setup in &setups {
         let (values, embeds) = input_embeds(setup, &device);
-        let rows = measure(setup, &embeds, &device);
+        let rows = measure(setup, &embeds);
         print_table(setup, &rows);
         if let Some(dir) = &peer {
             export(setup, &values, &rows, &dir.join(setup.name));

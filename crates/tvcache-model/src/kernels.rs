@@ -164,7 +164,9 @@ fn attention_on(input: &AttentionInput<'_>, width: Width) -> AttentionOutput {
         )
     });
     let scale = 1.0 / (hd as f32).sqrt();
-    let per_head: Vec<(Vec<f32>, Vec<f32>)> = on_pool(batch * heads, |bh| {
+    // Each head writes its kept rows straight into its part of `probs`.
+    let mut probs = vec![0.0f32; batch * heads * keep.len() * n_k];
+    let run = |bh: usize, probs: &mut [f32]| {
         let (b, h) = (bh / heads, bh % heads);
         let (kt, vt) = &transposed[b * kv_heads + h / group];
         let at = bh * n_q * hd;
@@ -179,19 +181,28 @@ fn attention_on(input: &AttentionInput<'_>, width: Width) -> AttentionOutput {
             hd,
             scale,
             keep: keep.clone(),
+            probs,
         };
         dispatch(head, width)
-    });
+    };
+    let per_head: Vec<Vec<f32>> = if probs.is_empty() {
+        on_pool(batch * heads, |bh| run(bh, &mut []))
+    } else {
+        use rayon::prelude::*;
+        probs
+            .par_chunks_mut(keep.len() * n_k)
+            .enumerate()
+            .map(|(bh, p)| run(bh, p))
+            .collect()
+    };
     // [B, N_H, n_q, hd] per head → [B, n_q, N_H·hd]
     let mut out = vec![0.0f32; batch * n_q * heads * hd];
-    let mut probs = Vec::with_capacity(batch * heads * keep.len() * n_k);
-    for (bh, (o, p)) in per_head.into_iter().enumerate() {
+    for (bh, o) in per_head.into_iter().enumerate() {
         let (b, h) = (bh / heads, bh % heads);
         for i in 0..n_q {
             let dst = (b * n_q + i) * heads * hd + h * hd;
             out[dst..dst + hd].copy_from_slice(&o[i * hd..(i + 1) * hd]);
         }
-        probs.extend_from_slice(&p);
     }
     AttentionOutput { out, probs }
 }
@@ -243,17 +254,18 @@ struct Head<'a> {
     hd: usize,
     scale: f32,
     keep: Range<usize>,
+    /// `[keep.len(), n_k]`: the kept rows' probabilities go here.
+    probs: &'a mut [f32],
 }
 
 impl WithSimd for Head<'_> {
-    /// The head's output `[n_q, hd]` and the probabilities of the `keep` rows `[len, n_k]`.
-    type Output = (Vec<f32>, Vec<f32>);
+    /// The head's output `[n_q, hd]` (the kept rows' probabilities go to `probs`).
+    type Output = Vec<f32>;
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) -> Self::Output {
         let (n_q, n_k, n_kp, hd) = (self.n_q, self.n_k, self.n_kp, self.hd);
         let mut out = vec![0.0f32; n_q * hd];
-        let mut probs = vec![0.0f32; self.keep.len() * n_k];
         let mut scores = vec![0.0f32; ROWS * n_kp];
         let mut i = 0;
         while i < n_q {
@@ -268,12 +280,12 @@ impl WithSimd for Head<'_> {
             for r in 0..rows {
                 if self.keep.contains(&(i + r)) {
                     let at = (i + r - self.keep.start) * n_k;
-                    probs[at..at + n_k].copy_from_slice(&scores[r * n_kp..r * n_kp + n_k]);
+                    self.probs[at..at + n_k].copy_from_slice(&scores[r * n_kp..r * n_kp + n_k]);
                 }
             }
             i += rows;
         }
-        (out, probs)
+        out
     }
 }
 

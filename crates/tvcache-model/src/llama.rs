@@ -230,15 +230,29 @@ impl Attention {
             });
             return (Self::attend_explicit(q, k, v, &mask.tensor, cfg), probs);
         }
+        let n_k = k.dims()[2];
+        Self::attend_host(q, &host_f32(k), &host_f32(v), n_k, mask, cfg, keep)
+    }
+
+    /// [`Attention::attend`] with the keys and values on the host, `[B, N_KV, n_k, hd]`
+    /// row-major; always the host kernel (no gradient flows through it).
+    pub fn attend_host(
+        q: Tensor<4>,
+        k: &[f32],
+        v: &[f32],
+        n_k: usize,
+        mask: &Mask,
+        cfg: &LlamaConfig,
+        keep: Option<Range<usize>>,
+    ) -> (Tensor<3>, Option<Vec<f32>>) {
         let device = q.device();
         let [b, n_q, heads, hd] = q.dims();
-        let n_k = k.dims()[2];
         // [B, n_q, N_H, hd] → [B, N_H, n_q, hd]
-        let (q, k, v) = (host_f32(q.swap_dims(1, 2)), host_f32(k), host_f32(v));
+        let q = host_f32(q.swap_dims(1, 2));
         let result = kernels::attention(&kernels::AttentionInput {
             q: &q,
-            k: &k,
-            v: &v,
+            k,
+            v,
             mask: &mask.host,
             batch: b,
             heads,
@@ -428,7 +442,7 @@ impl Llama {
 
 /// A float tensor's values on the host, in row-major order. Every tensor of the backbone is
 /// `f32` (checkpoints are widened on load), so another dtype is a bug, not an input error.
-fn host_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+pub(crate) fn host_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()
         .try_into_vec::<f32>()
         .expect("the backbone computes in f32")

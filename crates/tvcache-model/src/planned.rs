@@ -8,8 +8,9 @@
 //! tokens; the rows are re-gathered only at layers where some token's fate changes.
 
 use std::ops::Range;
+use std::time::{Duration, Instant};
 
-use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor};
+use burn::tensor::{Device, Tensor};
 use ndarray::{Array2, Array3, ArrayView2};
 use tvcache_cache::{CacheLayout, CacheStore, EnforceReport};
 use tvcache_types::entropy::{sum_x_ln_x, vectorized};
@@ -17,13 +18,14 @@ use tvcache_types::{CaptureRequest, Fate, LayerAttention, Plan, TokenLayout};
 
 use crate::ModelError;
 use crate::flops::{FlopCount, convention_layer_flops};
-use crate::llama::{Attention, Llama, Mask, index_tensor};
+use crate::llama::{Attention, Llama, Mask, host_f32, index_tensor};
 
-/// Per-layer key/value tensors of every visual token, `[1, N_KV, L_v, hd]` each, post-RoPE.
+/// Per-layer keys and values of every visual token, post-RoPE, on the host (where the attention
+/// kernel reads them): `[N_KV, L_v, hd]` row-major each.
 #[derive(Debug, Clone)]
 pub struct KvStorage {
-    keys: Vec<Tensor<4>>,
-    values: Vec<Tensor<4>>,
+    keys: Vec<Vec<f32>>,
+    values: Vec<Vec<f32>>,
 }
 
 /// The cache a planned forward reads and writes: bookkeeping from `tvcache-cache`, tensors here.
@@ -85,6 +87,10 @@ pub struct PlannedOutput {
     pub flops: FlopCount,
     /// How many reuses the cache refused (missing or stale entries) before the pass.
     pub enforced: EnforceReport,
+    /// Wall-clock time spent turning the probabilities of the captured rows into what the
+    /// probe asked for (the per-head block, head means, VLA-Cache's full entropy), part of the
+    /// forward's time. The rows themselves fall out of the attention kernel's softmax.
+    pub capture: Duration,
 }
 
 /// The rows the hidden state carries at one layer, and everything derived from them.
@@ -96,17 +102,15 @@ struct Rows {
     cos: Tensor<4>,
     sin: Tensor<4>,
     mask: Mask,
-    computed_index: Option<Tensor<1, Int>>,
-    keyed_index: Option<Tensor<1, Int>>,
 }
 
 impl Llama {
-    /// A cache sized for this backbone and `visual_tokens`, all entries invalid.
+    /// A cache sized for this backbone and `visual_tokens`, all entries invalid; it lives on
+    /// the host whatever the model's device.
     pub fn new_cache(
         &self,
         visual_tokens: usize,
         max_age: Option<u64>,
-        device: &Device,
     ) -> Result<KvCache, ModelError> {
         let cfg = self.config();
         let layout = CacheLayout {
@@ -116,7 +120,7 @@ impl Llama {
             visual_tokens,
             bytes_per_value: 4,
         };
-        let zeros = || Tensor::<4>::zeros([1, cfg.kv_heads, visual_tokens, cfg.head_dim], device);
+        let zeros = || vec![0.0f32; cfg.kv_heads * visual_tokens * cfg.head_dim];
         let storage = KvStorage {
             keys: (0..cfg.layers).map(|_| zeros()).collect(),
             values: (0..cfg.layers).map(|_| zeros()).collect(),
@@ -194,6 +198,7 @@ impl Llama {
         let mut flops = FlopCount::new(cfg.layers);
         let mut rows: Option<Rows> = None;
         let mut h: Tensor<3> = embeds.unsqueeze();
+        let mut capture_time = Duration::ZERO;
 
         for (l, layer) in self.layers.iter().enumerate() {
             if plan.changes_at(l) {
@@ -226,47 +231,28 @@ impl Llama {
             flops.matmul(Some(l), 2, n_q, d, kvd);
 
             // Fresh visual K/V overwrite the cache; the keys are BOS, every keyed visual token
-            // from the cache, and the tail.
+            // from the cache, and the tail. The cache lives on the host, where the attention
+            // kernel reads it.
+            let (fresh_k, fresh_v) = (host_f32(k), host_f32(v));
             let storage = cache.storage_mut();
-            let (keys, values) = {
-                let k_vis = k.clone().narrow(2, layout.bos, n_c);
-                let v_vis = v.clone().narrow(2, layout.bos, n_c);
-                update_slot(
-                    &mut storage.keys[l],
-                    k_vis,
-                    r.computed_index.as_ref(),
-                    layout.visual,
-                );
-                update_slot(
-                    &mut storage.values[l],
-                    v_vis,
-                    r.computed_index.as_ref(),
-                    layout.visual,
-                );
-                let read = |slot: &Tensor<4>| match &r.keyed_index {
-                    Some(idx) => slot.clone().select(2, idx.clone()),
-                    None => slot.clone(),
-                };
-                let assemble = |fresh: Tensor<4>, cached: Tensor<4>| {
-                    Tensor::cat(
-                        vec![
-                            fresh.clone().narrow(2, 0, layout.bos),
-                            cached,
-                            fresh.narrow(2, layout.bos + n_c, tail),
-                        ],
-                        2,
-                    )
-                };
-                (
-                    assemble(k, read(&storage.keys[l])),
-                    assemble(v, read(&storage.values[l])),
-                )
+            let shape = KvShape {
+                kv_heads: cfg.kv_heads,
+                hd: cfg.head_dim,
+                visual: layout.visual,
+                bos: layout.bos,
+                computed: n_c,
+                tail,
             };
+            shape.write(&mut storage.keys[l], &fresh_k, &r.computed);
+            shape.write(&mut storage.values[l], &fresh_v, &r.computed);
+            let keys = shape.assemble(&fresh_k, &storage.keys[l], &r.keyed);
+            let values = shape.assemble(&fresh_v, &storage.values[l], &r.keyed);
 
             // The probabilities of only the query rows the probe reads.
             let request = probe.request(l);
             let keep = request.any().then(|| capture_rows(request, layout, n_c));
-            let (attn, probs) = Attention::attend(q, keys, values, &r.mask, &cfg, keep.clone());
+            let (attn, probs) =
+                Attention::attend_host(q, &keys, &values, n_k, &r.mask, &cfg, keep.clone());
             flops.matmul(Some(l), 2 * cfg.heads, n_q, cfg.head_dim, n_k);
             h = h + layer.self_attn.o_proj.forward(attn);
             flops.matmul(Some(l), 1, n_q, qd, d);
@@ -278,9 +264,11 @@ impl Llama {
             flops.keys[l] = n_k;
 
             if let (Some(rows), Some(probs)) = (keep, probs) {
+                let start = Instant::now();
                 let captured = capture(
                     &probs, rows.start, request, layout, &r.keyed, n_c, cfg.heads,
                 )?;
+                capture_time += start.elapsed();
                 probe.after_layer(l, captured, plan)?;
             }
         }
@@ -296,6 +284,7 @@ impl Llama {
             positions,
             flops,
             enforced,
+            capture: capture_time,
         })
     }
 
@@ -325,16 +314,12 @@ impl Llama {
         let (q_pos, k_pos) = (with(&computed), with(&keyed));
         let (cos, sin) = self.rope().tables(&index_tensor(&q_pos, device));
         let mask = Mask::new(&q_pos, &k_pos, layout.action_range().start, device);
-        let computed_index = (computed.len() < n).then(|| index_tensor(&computed, device));
-        let keyed_index = (keyed.len() < n).then(|| index_tensor(&keyed, device));
         Rows {
             computed,
             keyed,
             cos,
             sin,
             mask,
-            computed_index,
-            keyed_index,
         }
     }
 }
@@ -376,24 +361,61 @@ fn gather_rows(
     Some(keep)
 }
 
-/// Writes the fresh `[1, N_KV, n_c, hd]` visual K or V into the cache slot.
-fn update_slot(
-    slot: &mut Tensor<4>,
-    fresh: Tensor<4>,
-    index: Option<&Tensor<1, Int>>,
+/// The layout of one layer's fresh keys (or values) and of its cache slot.
+struct KvShape {
+    kv_heads: usize,
+    hd: usize,
+    /// `L_v`.
     visual: usize,
-) {
-    let n_c = fresh.dims()[2];
-    if n_c == 0 {
-        return;
+    bos: usize,
+    /// Visual tokens computed at this layer.
+    computed: usize,
+    /// Text, proprio and action rows.
+    tail: usize,
+}
+
+impl KvShape {
+    /// Rows of the fresh keys: BOS, the computed visual tokens, the tail.
+    fn fresh(&self) -> usize {
+        self.bos + self.computed + self.tail
     }
-    *slot = match index {
-        None if n_c == visual => fresh,
-        Some(idx) => slot
-            .clone()
-            .select_assign(2, idx.clone(), fresh, IndexingUpdateOp::Assign),
-        None => unreachable!("a partial update always carries its index"),
-    };
+
+    /// Writes the fresh rows of the `computed` visual tokens into the cache slot.
+    ///
+    /// # Shapes
+    /// - slot: `[N_KV, L_v, hd]`; fresh: `[N_KV, fresh, hd]`
+    fn write(&self, slot: &mut [f32], fresh: &[f32], computed: &[usize]) {
+        let (hd, rows) = (self.hd, self.fresh());
+        for h in 0..self.kv_heads {
+            for (c, &j) in computed.iter().enumerate() {
+                let src = (h * rows + self.bos + c) * hd;
+                let dst = (h * self.visual + j) * hd;
+                slot[dst..dst + hd].copy_from_slice(&fresh[src..src + hd]);
+            }
+        }
+    }
+
+    /// The layer's keys (or values): the fresh BOS rows, the `keyed` visual tokens from the
+    /// slot (which already holds this step's computed ones), the fresh tail.
+    ///
+    /// # Shapes
+    /// - fresh: `[N_KV, fresh, hd]`; slot: `[N_KV, L_v, hd]` → `[N_KV, bos + keyed + tail, hd]`
+    fn assemble(&self, fresh: &[f32], slot: &[f32], keyed: &[usize]) -> Vec<f32> {
+        let (hd, rows) = (self.hd, self.fresh());
+        let n_k = self.bos + keyed.len() + self.tail;
+        let mut out = Vec::with_capacity(self.kv_heads * n_k * hd);
+        for h in 0..self.kv_heads {
+            let at = h * rows * hd;
+            out.extend_from_slice(&fresh[at..at + self.bos * hd]);
+            for &j in keyed {
+                let at = (h * self.visual + j) * hd;
+                out.extend_from_slice(&slot[at..at + hd]);
+            }
+            let tail = at + (self.bos + self.computed) * hd;
+            out.extend_from_slice(&fresh[tail..tail + self.tail * hd]);
+        }
+        out
+    }
 }
 
 /// The query rows whose attention `request` reads, in the layer's query order (BOS, `n_c`
@@ -500,19 +522,25 @@ pub fn full_attention_entropy(probs: &[f32], heads: usize, rows: usize, keys: us
     }
     let mut mean = vec![0.0f32; keys];
     let mut total = 0.0f64;
-    for q in 0..rows {
-        mean.fill(0.0);
-        for h in 0..heads {
-            let at = (h * rows + q) * keys;
-            for (m, &p) in mean.iter_mut().zip(&probs[at..at + keys]) {
-                *m += p;
+    vectorized(
+        #[inline(always)]
+        || {
+            for q in 0..rows {
+                let at = q * keys;
+                mean.copy_from_slice(&probs[at..at + keys]);
+                for h in 1..heads {
+                    let at = (h * rows + q) * keys;
+                    for (m, &p) in mean.iter_mut().zip(&probs[at..at + keys]) {
+                        *m += p;
+                    }
+                }
+                for m in mean.iter_mut() {
+                    *m /= heads as f32;
+                }
+                total -= f64::from(sum_x_ln_x(&mean));
             }
-        }
-        for m in mean.iter_mut() {
-            *m /= heads as f32;
-        }
-        total -= f64::from(vectorized(|| sum_x_ln_x(&mean)));
-    }
+        },
+    );
     (total / rows as f64) as f32
 }
 

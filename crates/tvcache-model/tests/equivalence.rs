@@ -80,7 +80,7 @@ fn planned(
 fn all_compute_plan_equals_plain_forward() {
     let m = model();
     let e = embeds(0);
-    let mut cache = m.new_cache(LAYOUT.visual, None, &device()).unwrap();
+    let mut cache = m.new_cache(LAYOUT.visual, None).unwrap();
     let mut plan = Plan::compute_all(config().layers, LAYOUT.visual);
     let (got, positions) = planned(&m, &e, &mut plan, &mut cache);
     assert_eq!(positions, (0..LAYOUT.len()).collect::<Vec<_>>());
@@ -104,7 +104,7 @@ fn reuse_plan() -> Plan {
 fn reuse_from_the_same_input_equals_the_full_forward() {
     let m = model();
     let e = embeds(0);
-    let mut cache = m.new_cache(LAYOUT.visual, None, &device()).unwrap();
+    let mut cache = m.new_cache(LAYOUT.visual, None).unwrap();
     planned(
         &m,
         &e,
@@ -127,7 +127,7 @@ fn reuse_from_the_same_input_equals_the_full_forward() {
 #[test]
 fn first_step_refuses_every_reuse() {
     let m = model();
-    let mut cache = m.new_cache(LAYOUT.visual, None, &device()).unwrap();
+    let mut cache = m.new_cache(LAYOUT.visual, None).unwrap();
     let mut plan = reuse_plan();
     let (got, _) = planned(&m, &embeds(0), &mut plan, &mut cache);
     assert_eq!(plan, Plan::compute_all(config().layers, LAYOUT.visual));
@@ -138,7 +138,7 @@ fn first_step_refuses_every_reuse() {
 fn reuse_from_another_frame_equals_a_naive_reference() {
     let m = model();
     let reference = Naive::new(&m);
-    let mut cache = m.new_cache(LAYOUT.visual, None, &device()).unwrap();
+    let mut cache = m.new_cache(LAYOUT.visual, None).unwrap();
     let all = Plan::compute_all(config().layers, LAYOUT.visual);
     planned(&m, &embeds(1), &mut all.clone(), &mut cache);
     let mut plan = reuse_plan();
@@ -154,7 +154,7 @@ fn reuse_from_another_frame_equals_a_naive_reference() {
     let diff = max_diff(&got, &want);
     assert!(diff <= 1e-4, "max |diff| = {diff}");
     // And the cache really mattered: the same plan over a cache of frame 2 gives other values.
-    let mut fresh = m.new_cache(LAYOUT.visual, None, &device()).unwrap();
+    let mut fresh = m.new_cache(LAYOUT.visual, None).unwrap();
     planned(&m, &embeds(2), &mut all.clone(), &mut fresh);
     let (other, _) = planned(&m, &embeds(2), &mut plan.clone(), &mut fresh);
     assert!(max_diff(&got, &other) > 1e-3, "cached K/V had no effect");
@@ -169,7 +169,7 @@ fn drop_equals_the_shortened_sequence_with_original_positions() {
     for &j in &dropped {
         plan.set_drop_from(j, 0).unwrap();
     }
-    let mut cache = m.new_cache(LAYOUT.visual, None, &device()).unwrap();
+    let mut cache = m.new_cache(LAYOUT.visual, None).unwrap();
     let (got, positions) = planned(&m, &e, &mut plan, &mut cache);
     let keep: Vec<usize> = (0..LAYOUT.len())
         .filter(|&p| !dropped.iter().any(|&j| LAYOUT.visual_position(j) == p))
@@ -188,7 +188,7 @@ fn drop_equals_the_shortened_sequence_with_original_positions() {
 #[test]
 fn flop_counter_of_an_all_compute_plan_equals_the_analytic_count() {
     let m = model();
-    let mut cache = m.new_cache(LAYOUT.visual, None, &device()).unwrap();
+    let mut cache = m.new_cache(LAYOUT.visual, None).unwrap();
     let out = m
         .forward_planned(
             tensor2(&embeds(0), LAYOUT.len()),

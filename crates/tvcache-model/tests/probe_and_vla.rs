@@ -61,7 +61,7 @@ fn all_requests() -> CaptureRequest {
 #[test]
 fn captured_slices_agree_with_each_other() {
     let m = Llama::random(config(), &mut Init::new(1), &Device::flex());
-    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = m.new_cache(12, None).unwrap();
     let mut plan = Plan::compute_all(4, 12);
     plan.set_drop_from(4, 0).unwrap();
     let mut probe = Recorder {
@@ -97,7 +97,7 @@ fn captured_slices_agree_with_each_other() {
 #[test]
 fn captured_attention_is_the_same_under_reuse_of_the_same_input() {
     let m = Llama::random(config(), &mut Init::new(1), &Device::flex());
-    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = m.new_cache(12, None).unwrap();
     let request = CaptureRequest {
         head_mean: true,
         ..CaptureRequest::NONE
@@ -149,7 +149,7 @@ fn a_hook_that_drops_equals_the_same_drops_planned_ahead() {
         drop: vec![2, 5, 9],
         at: 1,
     };
-    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = m.new_cache(12, None).unwrap();
     let mut plan = Plan::compute_all(4, 12);
     let a = m
         .forward_planned(embeds(), &LAYOUT, &mut plan, &mut cache, &mut hook)
@@ -159,7 +159,7 @@ fn a_hook_that_drops_equals_the_same_drops_planned_ahead() {
         ahead.set_drop_from(j, 2).unwrap();
     }
     assert_eq!(plan, ahead, "the executed plan records the hook's drops");
-    let mut cache = m.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = m.new_cache(12, None).unwrap();
     let b = m
         .forward_planned(
             embeds(),
@@ -206,7 +206,7 @@ fn vla_step_save_and_load_round_trip() {
     };
     let layout = v.layout(prompt.len());
     assert_eq!((layout.visual, layout.proprio, layout.action), (12, 1, 2));
-    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = v.backbone.new_cache(12, None).unwrap();
     let out = v
         .step(
             &obs,
@@ -222,7 +222,7 @@ fn vla_step_save_and_load_round_trip() {
     let dir = std::env::temp_dir().join(format!("tvcache-vla-{}", std::process::id()));
     v.save(&dir).unwrap();
     let back = Vla::load(&dir, &Device::flex()).unwrap();
-    let mut cache = back.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = back.backbone.new_cache(12, None).unwrap();
     let again = back
         .step(
             &obs,
@@ -243,7 +243,7 @@ fn vla_rejects_bad_observations() {
     let f = frames(1);
     let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
     let prompt = v.encode("push the block");
-    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = v.backbone.new_cache(12, None).unwrap();
     let mut plan = Plan::compute_all(4, 12);
     let no_proprio = Observation {
         frames: &refs,
@@ -322,7 +322,7 @@ fn a_probe_before_the_backbone_sees_the_visual_rows_and_its_drops_equal_planned_
         seen: Vec::new(),
         drop: vec![0, 5, 11],
     };
-    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = v.backbone.new_cache(12, None).unwrap();
     let mut plan = Plan::compute_all(4, 12);
     let hooked = v.step(&obs, &mut plan, &mut cache, &mut probe).unwrap();
     assert_eq!(probe.seen, expected, "rows 1..1+L_v of embed");
@@ -331,11 +331,11 @@ fn a_probe_before_the_backbone_sees_the_visual_rows_and_its_drops_equal_planned_
         ahead.set_drop_from(j, 0).unwrap();
     }
     assert_eq!(plan, ahead);
-    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = v.backbone.new_cache(12, None).unwrap();
     let planned = v.step(&obs, &mut ahead, &mut cache, &mut NoProbe).unwrap();
     assert_eq!(hooked.actions, planned.actions);
     assert_eq!(hooked.flops.total(), planned.flops.total());
-    let mut cache = v.backbone.new_cache(12, None, &Device::flex()).unwrap();
+    let mut cache = v.backbone.new_cache(12, None).unwrap();
     let full = v
         .step(
             &obs,

@@ -104,7 +104,7 @@ fn batched_forward_equals_the_inference_step() {
             prompt: &prompt,
             proprio: Some(&proprio),
         };
-        let mut cache = model.backbone.new_cache(12, None, &device).unwrap();
+        let mut cache = model.backbone.new_cache(12, None).unwrap();
         let out = model
             .step(
                 &obs,

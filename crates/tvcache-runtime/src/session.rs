@@ -46,9 +46,7 @@ impl PolicySession {
             model.backbone.config().layers,
             retention,
         )?;
-        let cache = model
-            .backbone
-            .new_cache(grid.num_tokens(), None, &model.device())?;
+        let cache = model.backbone.new_cache(grid.num_tokens(), None)?;
         Ok(PolicySession {
             model,
             router,
@@ -160,6 +158,7 @@ impl PolicySession {
             stats: routed.stats,
             timings: StepTimings {
                 model: elapsed.saturating_sub(decisions),
+                capture: out.planned.capture,
                 routing,
             },
             forced: out.planned.enforced.forced(),

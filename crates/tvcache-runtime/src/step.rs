@@ -30,6 +30,9 @@ pub struct StepTimings {
     /// The model: embedding, planned forward and action head, less the pruning decisions made
     /// inside it.
     pub model: Duration,
+    /// Of `model`, the time spent assembling the attention the method reads (see
+    /// `tvcache_model::PlannedOutput::capture`); zero for a method that reads none.
+    pub capture: Duration,
     /// Routing by component; a pruning baseline's decisions (DivPrune's before the backbone,
     /// FastV's and SparseVLM's inside the forward) count as token selection and in the total.
     pub routing: RoutingTimings,
