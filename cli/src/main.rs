@@ -12,6 +12,11 @@ use clap::{Parser, Subcommand};
 
 use crate::commands::{backbone, eval, flops, init_model, merge, run, sweep, train, viz};
 
+/// mimalloc keeps the buffers a forward frees for the next layer; glibc's allocator hands them
+/// back to the kernel and faults them in again, a fifth of a step on the bundled model.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Training-free visual-token caching for Vision-Language-Action inference.
 #[derive(Debug, Parser)]
 #[command(name = "tvcache", version, about, long_about = None)]

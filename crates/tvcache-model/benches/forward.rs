@@ -27,6 +27,10 @@ use tvcache_model::{
 use tvcache_types::stats::median;
 use tvcache_types::{Plan, TokenLayout};
 
+/// The allocator the `tvcache` binary runs with (see `cli/src/main.rs`).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 const WARMUP: usize = 3;
 const RUNS: usize = 15;
 /// Training steps timed (after one warm-up step) for the peer comparison.

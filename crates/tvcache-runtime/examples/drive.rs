@@ -14,6 +14,11 @@ use tvcache_model::{Backend, Vla};
 use tvcache_runtime::{Observation, PolicySession};
 use tvcache_types::{Frame, Retention};
 
+/// A program that steps a policy should use an allocator that keeps freed buffers (glibc's
+/// returns them to the kernel each layer and faults them back in; see `docs/method.md`).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> Result<(), Box<dyn Error>> {
     let mut args = std::env::args().skip(1);
     let model_dir = PathBuf::from(args.next().unwrap_or_else(|| "fixtures/model".into()));
