@@ -134,6 +134,25 @@ pub fn print(report: &Report) {
         t.routing_ms[4],
         t.routing_ms[5]
     );
+    println!(
+        "capture (ms, part of the model time): mean {:.3}; peak memory {}",
+        t.capture_ms,
+        peak_memory().unwrap_or_else(|| "not available on this system".to_owned())
+    );
+}
+
+/// The process's peak resident memory so far, from Linux's `/proc/self/status` (`VmHWM`).
+fn peak_memory() -> Option<String> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .trim()
+        .strip_suffix("kB")?
+        .trim()
+        .parse()
+        .ok()?;
+    Some(format!("{:.1} MiB", kib / 1024.0))
 }
 
 /// The episodes a `run --json OUT` has finished, one JSON line each, in `OUT.partial.jsonl`.

@@ -8,8 +8,8 @@
 //! branch-free polynomial ([`exp`]) and spread the heads over burn-flex's own thread pool.
 //! Autodiff never comes here: training differentiates burn's ops (`llama.rs`).
 //!
-//! **Bit-identical at every vector width.** The loops run compiled for AVX2 + FMA where the CPU
-//! has it and for the SSE2 baseline elsewhere ([`vectorized`]). Every product-sum is a chain of
+//! **Bit-identical at every vector width.** The loops run compiled for AVX-512 or AVX2 + FMA
+//! where the CPU has them and for the SSE2 baseline elsewhere (pulp's run-time dispatch). Every product-sum is a chain of
 //! fused multiply-adds (`f32::mul_add`, one rounding, the same in hardware and in libm) in a
 //! fixed order: a score accumulates over the head dimension in order; a value-product and a
 //! softmax sum accumulate in [`LANES`] partial sums, element `j` into lane `j mod LANES`, added
@@ -123,9 +123,12 @@ pub fn attention(input: &AttentionInput<'_>) -> AttentionOutput {
 /// Which vector unit the kernels are compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Width {
-    /// AVX2 + FMA where the CPU has it.
+    /// AVX-512 where the CPU has it, else AVX2 + FMA where it has that.
     Widest,
-    /// The baseline (SSE2 on x86-64), for the tests that compare the two.
+    /// AVX2 + FMA where the CPU has it, for the tests that compare widths.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Avx2,
+    /// The baseline (SSE2 on x86-64), for the tests that compare widths.
     #[cfg_attr(not(test), allow(dead_code))]
     Baseline,
 }
@@ -207,15 +210,22 @@ fn attention_on(input: &AttentionInput<'_>, width: Width) -> AttentionOutput {
     AttentionOutput { out, probs }
 }
 
-/// Runs `op` compiled for AVX2 + FMA where the CPU has it and `width` allows, else for the
+/// Runs `op` compiled for the widest vector unit the CPU has that `width` allows, else for the
 /// baseline.
 #[inline(always)]
 fn dispatch<Op: WithSimd>(op: Op, width: Width) -> Op::Output {
     #[cfg(target_arch = "x86_64")]
-    if width == Width::Widest
-        && let Some(simd) = pulp::x86::V3::try_new()
     {
-        return Simd::vectorize(simd, op);
+        if width == Width::Widest
+            && let Some(simd) = pulp::x86::V4::try_new()
+        {
+            return Simd::vectorize(simd, op);
+        }
+        if width != Width::Baseline
+            && let Some(simd) = pulp::x86::V3::try_new()
+        {
+            return Simd::vectorize(simd, op);
+        }
     }
     Simd::vectorize(Scalar::new(), op)
 }
@@ -521,13 +531,13 @@ mod tests {
             hd,
             keep: Some(0..n_q),
         };
-        let (wide, base) = (
-            attention_on(&input, Width::Widest),
-            attention_on(&input, Width::Baseline),
-        );
         let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&wide.out), bits(&base.out));
-        assert_eq!(bits(&wide.probs), bits(&base.probs));
+        let base = attention_on(&input, Width::Baseline);
+        for width in [Width::Widest, Width::Avx2] {
+            let got = attention_on(&input, width);
+            assert_eq!(bits(&got.out), bits(&base.out), "{width:?}");
+            assert_eq!(bits(&got.probs), bits(&base.probs), "{width:?}");
+        }
         let gate = values(1000, 7);
         let plain: Vec<f32> = gate
             .iter()

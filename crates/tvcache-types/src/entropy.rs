@@ -25,8 +25,8 @@ pub fn fast_ln(x: f32) -> f32 {
 }
 
 /// Runs `kernel` compiled for the widest vector unit of this CPU that the build dispatches to (on
-/// x86-64: AVX2 with FMA where present, else the SSE2 baseline), chosen at run time, so one build
-/// is fast on every machine. The functions of this module are inlined into the kernel; callers
+/// x86-64: AVX-512 where present, else AVX2 with FMA, else the SSE2 baseline), chosen at run
+/// time, so one build is fast on every machine. The functions of this module are inlined into the kernel; callers
 /// mark their closure `#[inline(always)]` so its loops are compiled there too.
 ///
 /// The results are bit-identical at every width: each lane does the same IEEE operations (Rust
@@ -35,13 +35,19 @@ pub fn fast_ln(x: f32) -> f32 {
 #[inline(always)]
 pub fn vectorized<R>(kernel: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
-    if let Some(simd) = pulp::x86::V3::try_new() {
-        return pulp::Simd::vectorize(simd, kernel);
+    {
+        if let Some(simd) = pulp::x86::V4::try_new() {
+            return pulp::Simd::vectorize(simd, kernel);
+        }
+        if let Some(simd) = pulp::x86::V3::try_new() {
+            return pulp::Simd::vectorize(simd, kernel);
+        }
     }
     kernel()
 }
 
-/// Lanes of the accumulators: wide enough for two AVX2 registers, so the sums vectorise.
+/// Lanes of the accumulators: one AVX-512 register, two AVX2 ones, so the sums vectorise at
+/// every width without the width changing the order of the additions.
 pub const LANES: usize = 16;
 
 /// `(Σ_j x_j, Σ_j x_j ln x_j)` over `row`, with the `0 · ln 0 = 0` convention (subnormal
@@ -141,8 +147,8 @@ mod tests {
     }
 
     proptest::proptest! {
-        /// The kernel compiled for the CPU's vector unit (AVX2 where present) and the baseline
-        /// build give the same bits.
+        /// The kernel compiled for the CPU's vector unit (AVX-512 or AVX2 where present) and the
+        /// baseline build give the same bits.
         #[test]
         fn every_width_gives_the_same_bits(row in proptest::collection::vec(
             proptest::prop_oneof![proptest::strategy::Just(0.0f32), 0.0f32..1.0, 1e-30f32..1e-20],
