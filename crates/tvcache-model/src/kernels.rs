@@ -117,7 +117,16 @@ const KEY_PAD: usize = 32;
 /// Scaled dot-product attention with grouped key/value heads (keys are never repeated), the
 /// `(batch, head)` pairs spread over the thread pool.
 pub fn attention(input: &AttentionInput<'_>) -> AttentionOutput {
-    attention_on(input, Width::Widest)
+    let mut probs = Vec::new();
+    let out = attention_on(input, &mut probs, Width::Widest);
+    AttentionOutput { out, probs }
+}
+
+/// [`attention`] writing the kept rows' probabilities into `probs` (resized to
+/// `B·N_H·keep.len()·n_k`; a buffer kept across calls is not cleared, only overwritten), and
+/// returning the output `[B, n_q, N_H·hd]`.
+pub fn attention_into(input: &AttentionInput<'_>, probs: &mut Vec<f32>) -> Vec<f32> {
+    attention_on(input, probs, Width::Widest)
 }
 
 /// Which vector unit the kernels are compiled for.
@@ -133,7 +142,7 @@ enum Width {
     Baseline,
 }
 
-fn attention_on(input: &AttentionInput<'_>, width: Width) -> AttentionOutput {
+fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> Vec<f32> {
     let &AttentionInput {
         batch,
         heads,
@@ -167,8 +176,13 @@ fn attention_on(input: &AttentionInput<'_>, width: Width) -> AttentionOutput {
         )
     });
     let scale = 1.0 / (hd as f32).sqrt();
-    // Each head writes its kept rows straight into its part of `probs`.
-    let mut probs = vec![0.0f32; batch * heads * keep.len() * n_k];
+    // Each head writes its kept rows straight into its part of `probs`, every value of it.
+    let needed = batch * heads * keep.len() * n_k;
+    if probs.len() > needed {
+        probs.truncate(needed);
+    } else {
+        probs.resize(needed, 0.0);
+    }
     let run = |bh: usize, probs: &mut [f32]| {
         let (b, h) = (bh / heads, bh % heads);
         let (kt, vt) = &transposed[b * kv_heads + h / group];
@@ -207,7 +221,7 @@ fn attention_on(input: &AttentionInput<'_>, width: Width) -> AttentionOutput {
             out[dst..dst + hd].copy_from_slice(&o[i * hd..(i + 1) * hd]);
         }
     }
-    AttentionOutput { out, probs }
+    out
 }
 
 /// Runs `op` compiled for the widest vector unit the CPU has that `width` allows, else for the
@@ -532,11 +546,13 @@ mod tests {
             keep: Some(0..n_q),
         };
         let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-        let base = attention_on(&input, Width::Baseline);
+        let mut base_probs = Vec::new();
+        let base_out = attention_on(&input, &mut base_probs, Width::Baseline);
         for width in [Width::Widest, Width::Avx2] {
-            let got = attention_on(&input, width);
-            assert_eq!(bits(&got.out), bits(&base.out), "{width:?}");
-            assert_eq!(bits(&got.probs), bits(&base.probs), "{width:?}");
+            let mut probs = vec![1.0; 3];
+            let out = attention_on(&input, &mut probs, width);
+            assert_eq!(bits(&out), bits(&base_out), "{width:?}");
+            assert_eq!(bits(&probs), bits(&base_probs), "{width:?}");
         }
         let gate = values(1000, 7);
         let plain: Vec<f32> = gate

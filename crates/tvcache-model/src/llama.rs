@@ -231,11 +231,24 @@ impl Attention {
             return (Self::attend_explicit(q, k, v, &mask.tensor, cfg), probs);
         }
         let n_k = k.dims()[2];
-        Self::attend_host(q, &host_f32(k), &host_f32(v), n_k, mask, cfg, keep)
+        let mut probs = Vec::new();
+        let out = Self::attend_host(
+            q,
+            &host_f32(k),
+            &host_f32(v),
+            n_k,
+            mask,
+            cfg,
+            keep.clone(),
+            &mut probs,
+        );
+        (out, keep.map(|_| probs))
     }
 
     /// [`Attention::attend`] with the keys and values on the host, `[B, N_KV, n_k, hd]`
-    /// row-major; always the host kernel (no gradient flows through it).
+    /// row-major, the kept rows' probabilities written into `probs` (a buffer that may be kept
+    /// across calls); always the host kernel (no gradient flows through it).
+    #[allow(clippy::too_many_arguments)]
     pub fn attend_host(
         q: Tensor<4>,
         k: &[f32],
@@ -244,26 +257,29 @@ impl Attention {
         mask: &Mask,
         cfg: &LlamaConfig,
         keep: Option<Range<usize>>,
-    ) -> (Tensor<3>, Option<Vec<f32>>) {
+        probs: &mut Vec<f32>,
+    ) -> Tensor<3> {
         let device = q.device();
         let [b, n_q, heads, hd] = q.dims();
         // [B, n_q, N_H, hd] → [B, N_H, n_q, hd]
         let q = host_f32(q.swap_dims(1, 2));
-        let result = kernels::attention(&kernels::AttentionInput {
-            q: &q,
-            k,
-            v,
-            mask: &mask.host,
-            batch: b,
-            heads,
-            kv_heads: cfg.kv_heads,
-            n_q,
-            n_k,
-            hd,
-            keep: keep.clone(),
-        });
-        let out = Tensor::from_data(TensorData::new(result.out, [b, n_q, heads * hd]), &device);
-        (out, keep.map(|_| result.probs))
+        let out = kernels::attention_into(
+            &kernels::AttentionInput {
+                q: &q,
+                k,
+                v,
+                mask: &mask.host,
+                batch: b,
+                heads,
+                kv_heads: cfg.kv_heads,
+                n_q,
+                n_k,
+                hd,
+                keep,
+            },
+            probs,
+        );
+        Tensor::from_data(TensorData::new(out, [b, n_q, heads * hd]), &device)
     }
 
     /// [`Attention::attend`] as separate differentiable ops, grouping the query heads per

@@ -26,6 +26,9 @@ use crate::llama::{Attention, Llama, Mask, host_f32, index_tensor};
 pub struct KvStorage {
     keys: Vec<Vec<f32>>,
     values: Vec<Vec<f32>>,
+    /// The captured rows' probabilities of the layer being run, reused from layer to layer and
+    /// step to step.
+    probs: Vec<f32>,
 }
 
 /// The cache a planned forward reads and writes: bookkeeping from `tvcache-cache`, tensors here.
@@ -124,6 +127,7 @@ impl Llama {
         let storage = KvStorage {
             keys: (0..cfg.layers).map(|_| zeros()).collect(),
             values: (0..cfg.layers).map(|_| zeros()).collect(),
+            probs: Vec::new(),
         };
         Ok(CacheStore::new(layout, storage, max_age)?)
     }
@@ -251,8 +255,16 @@ impl Llama {
             // The probabilities of only the query rows the probe reads.
             let request = probe.request(l);
             let keep = request.any().then(|| capture_rows(request, layout, n_c));
-            let (attn, probs) =
-                Attention::attend_host(q, &keys, &values, n_k, &r.mask, &cfg, keep.clone());
+            let attn = Attention::attend_host(
+                q,
+                &keys,
+                &values,
+                n_k,
+                &r.mask,
+                &cfg,
+                keep.clone(),
+                &mut storage.probs,
+            );
             flops.matmul(Some(l), 2 * cfg.heads, n_q, cfg.head_dim, n_k);
             h = h + layer.self_attn.o_proj.forward(attn);
             flops.matmul(Some(l), 1, n_q, qd, d);
@@ -263,10 +275,16 @@ impl Llama {
             flops.queries[l] = n_q;
             flops.keys[l] = n_k;
 
-            if let (Some(rows), Some(probs)) = (keep, probs) {
+            if let Some(rows) = keep {
                 let start = Instant::now();
                 let captured = capture(
-                    &probs, rows.start, request, layout, &r.keyed, n_c, cfg.heads,
+                    &cache.storage().probs,
+                    rows.start,
+                    request,
+                    layout,
+                    &r.keyed,
+                    n_c,
+                    cfg.heads,
                 )?;
                 capture_time += start.elapsed();
                 probe.after_layer(l, captured, plan)?;
