@@ -31,7 +31,7 @@ pub struct KvStorage {
     probs: Vec<f32>,
 }
 
-/// The cache a planned forward reads and writes: bookkeeping from `tvcache-cache`, tensors here.
+/// The cache a planned forward reads and writes: bookkeeping from `tvcache-cache`, buffers here.
 pub type KvCache = CacheStore<KvStorage>;
 
 /// Observes the forward: may drop visual tokens before the first layer from their input
