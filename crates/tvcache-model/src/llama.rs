@@ -208,8 +208,9 @@ impl Attention {
 
     /// Scaled dot-product attention of `q` over `k`/`v` under `mask`: the output before
     /// `o_proj`, and the probabilities of the query rows `keep` on the host
-    /// (`[B, N_H, keep.len(), n_k]`, row-major) when asked. Off autodiff this runs the host kernel of `kernels.rs`; under autodiff, the
-    /// same computation as burn's differentiable ops ([`Attention::attend_explicit`]).
+    /// (`[B, N_H, keep.len(), n_k]`, row-major) when asked. Off autodiff this runs the host
+    /// kernel of `kernels.rs`; under autodiff, the same computation as burn's differentiable ops
+    /// ([`Attention::attend_explicit`]).
     ///
     /// # Shapes
     /// - q: `[B, n_q, N_H, hd]`; k, v: `[B, N_KV, n_k, hd]`; mask: `n_q × n_k`
