@@ -1,5 +1,6 @@
 //! Host kernels of the inference forward: attention (scores, mask, softmax, value product, and
-//! the probabilities of chosen query rows) and the SwiGLU gate `silu(g) ⊙ u`.
+//! the probabilities of chosen query rows), the SwiGLU gate `silu(g) ⊙ u`, and the projections'
+//! matmul against weights packed once per model.
 //!
 //! burn-flex runs the exponential of softmax and SiLU as a scalar libm call per element and its
 //! fused attention as one small `gemm` pair per head; at this repository's sizes (hd = 12–32,
@@ -415,6 +416,145 @@ fn lane_sum(acc: &[f32; LANES]) -> f32 {
     acc.iter().fold(0.0, |s, &x| s + x)
 }
 
+/// Columns of one weight panel: two AVX-512 registers.
+const PANEL: usize = 32;
+
+/// A weight `[d, m]` (burn's `Linear` layout, `y = x·W`) in column panels of [`PANEL`]: panel
+/// `p` holds columns `32p..32p + 32` of every row, zero beyond `m`, so a matmul streams it in
+/// order. Packed once per model; the packed copy is the size of the weight.
+#[derive(Debug, Clone)]
+pub struct PackedWeight {
+    data: Vec<f32>,
+    d: usize,
+    m: usize,
+}
+
+impl PackedWeight {
+    /// Packs `w`, `[d, m]` row-major.
+    pub fn new(w: &[f32], d: usize, m: usize) -> Self {
+        assert_eq!(w.len(), d * m, "a [{d}, {m}] weight");
+        let panels = m.div_ceil(PANEL);
+        let mut data = vec![0.0f32; panels * d * PANEL];
+        for p in 0..panels {
+            let width = (m - p * PANEL).min(PANEL);
+            for k in 0..d {
+                let dst = (p * d + k) * PANEL;
+                let src = k * m + p * PANEL;
+                data[dst..dst + width].copy_from_slice(&w[src..src + width]);
+            }
+        }
+        PackedWeight { data, d, m }
+    }
+
+    /// Input width `d`.
+    pub fn rows(&self) -> usize {
+        self.d
+    }
+
+    /// Output width `m`.
+    pub fn cols(&self) -> usize {
+        self.m
+    }
+}
+
+/// `x·W` for `x` `[n, d]` row-major: `[n, m]`. Every output is one chain of fused multiply-adds
+/// over `k = 0..d` in order, whatever the vector width (burn-flex's gemm sums the same way while
+/// `d` fits one of its blocks, so at this repository's sizes the two agree to the bit). The rows
+/// are split over the thread pool.
+pub fn matmul(x: &[f32], n: usize, w: &PackedWeight) -> Vec<f32> {
+    matmul_on(x, n, w, Width::Widest)
+}
+
+fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, width: Width) -> Vec<f32> {
+    assert_eq!(x.len(), n * w.d, "[{n}, {}] inputs", w.d);
+    let mut out = vec![0.0f32; n * w.m];
+    if out.is_empty() {
+        return out;
+    }
+    // Whole blocks of rows per thread; a short input stays on one.
+    let threads = rayon::current_num_threads().max(1);
+    let chunk = n.div_ceil(threads).div_ceil(ROWS).max(2) * ROWS;
+    use rayon::prelude::*;
+    out.par_chunks_mut(chunk * w.m)
+        .enumerate()
+        .for_each(|(t, out)| {
+            let rows = out.len() / w.m;
+            let first = t * chunk;
+            dispatch(
+                MatmulRows {
+                    x: &x[first * w.d..(first + rows) * w.d],
+                    w,
+                    rows,
+                    out,
+                },
+                width,
+            );
+        });
+    out
+}
+
+/// A contiguous range of a matmul's rows.
+struct MatmulRows<'a> {
+    x: &'a [f32],
+    w: &'a PackedWeight,
+    rows: usize,
+    out: &'a mut [f32],
+}
+
+impl WithSimd for MatmulRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        // Eight accumulators either way: 4 rows × 2 registers at 16 lanes, 2 rows × 4 at 8.
+        if S::F32_LANES >= 16 {
+            self.run::<S, 4>(simd);
+        } else {
+            self.run::<S, 2>(simd);
+        }
+    }
+}
+
+impl MatmulRows<'_> {
+    #[inline(always)]
+    fn run<S: Simd, const R: usize>(self, simd: S) {
+        let (d, m) = (self.w.d, self.w.m);
+        let regs = PANEL / S::F32_LANES;
+        let zero = simd.splat_f32s(0.0);
+        let mut lanes = [0.0f32; PANEL];
+        for p in 0..m.div_ceil(PANEL) {
+            let (panel, _) = S::as_simd_f32s(&self.w.data[p * d * PANEL..(p + 1) * d * PANEL]);
+            let width = (m - p * PANEL).min(PANEL);
+            let mut i = 0;
+            while i < self.rows {
+                let rows = (self.rows - i).min(R);
+                // A short last block repeats its last row; only real rows are written.
+                let x: [&[f32]; R] = std::array::from_fn(|r| {
+                    let row = i + r.min(rows - 1);
+                    &self.x[row * d..(row + 1) * d]
+                });
+                let mut acc = [[zero; PANEL]; R];
+                for k in 0..d {
+                    let wk = &panel[k * regs..(k + 1) * regs];
+                    for r in 0..R {
+                        let xv = simd.splat_f32s(x[r][k]);
+                        for (a, &wv) in acc[r].iter_mut().zip(wk) {
+                            *a = simd.mul_add_f32s(xv, wv, *a);
+                        }
+                    }
+                }
+                for (r, sums) in acc.iter().enumerate().take(rows) {
+                    let (out_regs, _) = S::as_mut_simd_f32s(&mut lanes);
+                    out_regs.copy_from_slice(&sums[..regs]);
+                    let at = (i + r) * m + p * PANEL;
+                    self.out[at..at + width].copy_from_slice(&lanes[..width]);
+                }
+                i += rows;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -561,6 +701,32 @@ mod tests {
             .map(|(&g, &u)| g / (1.0 + exp(-g)) * u)
             .collect();
         assert_eq!(bits(&swiglu(&gate, &q[..1000])), bits(&plain));
+    }
+
+    #[test]
+    fn matmul_is_the_k_ordered_sum_at_every_width() {
+        for (n, d, m) in [(13, 37, 70), (1, 5, 3), (8, 96, 32), (9, 16, 33)] {
+            let x = values(n * d, 8);
+            let w = values(d * m, 9);
+            let packed = PackedWeight::new(&w, d, m);
+            assert_eq!((packed.rows(), packed.cols()), (d, m));
+            // The definition: one fused multiply-add chain per output, k in order.
+            let want: Vec<u32> = (0..n * m)
+                .map(|o| {
+                    let (i, j) = (o / m, o % m);
+                    (0..d)
+                        .fold(0.0f32, |a, k| x[i * d + k].mul_add(w[k * m + j], a))
+                        .to_bits()
+                })
+                .collect();
+            for width in [Width::Widest, Width::Avx2, Width::Baseline] {
+                let got: Vec<u32> = matmul_on(&x, n, &packed, width)
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect();
+                assert_eq!(got, want, "{n}×{d}×{m} at {width:?}");
+            }
+        }
     }
 
     #[test]

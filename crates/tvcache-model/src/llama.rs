@@ -9,6 +9,7 @@ use burn::module::Module;
 use burn::nn::{Linear, RmsNorm};
 use burn::tensor::activation::{silu, softmax};
 use std::ops::Range;
+use std::sync::OnceLock;
 
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
@@ -27,6 +28,9 @@ pub(crate) struct Attention {
     pub(crate) v_proj: Linear,
     /// `[N_H·hd, d]`.
     pub(crate) o_proj: Linear,
+    /// Q, K, V and O packed for the inference matmul.
+    #[module(skip)]
+    pub(crate) packed: Packed,
 }
 
 /// The SwiGLU MLP: `down(silu(gate(x)) ⊙ up(x))`.
@@ -38,6 +42,58 @@ pub(crate) struct Mlp {
     pub(crate) up_proj: Linear,
     /// `[m, d]`.
     pub(crate) down_proj: Linear,
+    /// Gate, up and down packed for the inference matmul.
+    #[module(skip)]
+    pub(crate) packed: Packed,
+}
+
+/// A module's linear layers packed for [`kernels::matmul`], made on first use off autodiff.
+/// A clone is empty (burn clones skipped fields when it maps a module to a new record or
+/// device), so a packed copy never outlives the weights it was made from.
+#[derive(Debug, Default)]
+pub(crate) struct Packed(OnceLock<Vec<kernels::PackedWeight>>);
+
+impl Clone for Packed {
+    fn clone(&self) -> Self {
+        Packed::default()
+    }
+}
+
+impl Packed {
+    /// The packed weights of `layers`, in order.
+    fn get(&self, layers: &[&Linear]) -> &[kernels::PackedWeight] {
+        self.0.get_or_init(|| {
+            layers
+                .iter()
+                .map(|l| {
+                    let [d, m] = l.weight.dims();
+                    kernels::PackedWeight::new(&host_f32(l.weight.val()), d, m)
+                })
+                .collect()
+        })
+    }
+}
+
+/// `layer.forward(x)`: off autodiff the packed matmul with the bias added after it, as burn's
+/// `linear` adds it (the same single rounding per value).
+///
+/// # Shapes
+/// - x: `[B, n, d]` → `[B, n, m]`
+fn project(layer: &Linear, packed: Option<&kernels::PackedWeight>, x: Tensor<3>) -> Tensor<3> {
+    let Some(w) = packed else {
+        return layer.forward(x);
+    };
+    let (device, [b, n, _]) = (x.device(), x.dims());
+    let mut out = kernels::matmul(&host_f32(x), b * n, w);
+    if let Some(bias) = &layer.bias {
+        let bias = host_f32(bias.val());
+        for row in out.chunks_exact_mut(w.cols()) {
+            for (o, &v) in row.iter_mut().zip(&bias) {
+                *o += v;
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(out, [b, n, w.cols()]), &device)
 }
 
 /// One pre-norm decoder layer.
@@ -178,6 +234,23 @@ pub(crate) fn index_tensor(indices: &[usize], device: &Device) -> Tensor<1, Int>
 }
 
 impl Attention {
+    /// The packed Q, K, V, O weights, off autodiff.
+    fn packed(&self, x: &Tensor<3>) -> Option<&[kernels::PackedWeight]> {
+        (!x.device().is_autodiff()).then(|| {
+            self.packed
+                .get(&[&self.q_proj, &self.k_proj, &self.v_proj, &self.o_proj])
+        })
+    }
+
+    /// The output projection `o_proj(attn)`.
+    ///
+    /// # Shapes
+    /// - attn: `[B, n, N_H·hd]` → `[B, n, d]`
+    pub fn output(&self, attn: Tensor<3>) -> Tensor<3> {
+        let packed = self.packed(&attn);
+        project(&self.o_proj, packed.map(|p| &p[3]), attn)
+    }
+
     /// Projects `x` to rotated queries `[B, n, N_H, hd]` and keys/values `[B, N_KV, n, hd]`.
     pub fn qkv(
         &self,
@@ -187,18 +260,25 @@ impl Attention {
         sin: &Tensor<4>,
     ) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, n, _] = x.dims();
-        let q = self
-            .q_proj
-            .forward(x.clone())
-            .reshape([b, n, cfg.heads, cfg.head_dim]);
-        let k = self
-            .k_proj
-            .forward(x.clone())
-            .reshape([b, n, cfg.kv_heads, cfg.head_dim]);
-        let v = self
-            .v_proj
-            .forward(x)
-            .reshape([b, n, cfg.kv_heads, cfg.head_dim]);
+        let packed = self.packed(&x);
+        let q = project(&self.q_proj, packed.map(|p| &p[0]), x.clone()).reshape([
+            b,
+            n,
+            cfg.heads,
+            cfg.head_dim,
+        ]);
+        let k = project(&self.k_proj, packed.map(|p| &p[1]), x.clone()).reshape([
+            b,
+            n,
+            cfg.kv_heads,
+            cfg.head_dim,
+        ]);
+        let v = project(&self.v_proj, packed.map(|p| &p[2]), x).reshape([
+            b,
+            n,
+            cfg.kv_heads,
+            cfg.head_dim,
+        ]);
         let q = apply_rope(q, cos, sin);
         // [B, n, N_KV, hd] → [B, N_KV, n, hd]: the layout the cache stores.
         let k = apply_rope(k, cos, sin).swap_dims(1, 2);
@@ -355,16 +435,19 @@ impl Mlp {
     /// `down(silu(gate(x)) ⊙ up(x))`; off autodiff the gate is one host pass
     /// ([`kernels::swiglu`]).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let gate = self.gate_proj.forward(x.clone());
-        let up = self.up_proj.forward(x);
-        let gated = if gate.device().is_autodiff() {
-            silu(gate) * up
-        } else {
-            let (device, dims) = (gate.device(), gate.dims());
-            let values = kernels::swiglu(&host_f32(gate), &host_f32(up));
-            Tensor::from_data(TensorData::new(values, dims), &device)
-        };
-        self.down_proj.forward(gated)
+        if x.device().is_autodiff() {
+            let gate = self.gate_proj.forward(x.clone());
+            return self.down_proj.forward(silu(gate) * self.up_proj.forward(x));
+        }
+        let packed = self
+            .packed
+            .get(&[&self.gate_proj, &self.up_proj, &self.down_proj]);
+        let gate = project(&self.gate_proj, Some(&packed[0]), x.clone());
+        let up = project(&self.up_proj, Some(&packed[1]), x);
+        let (device, dims) = (gate.device(), gate.dims());
+        let values = kernels::swiglu(&host_f32(gate), &host_f32(up));
+        let gated = Tensor::from_data(TensorData::new(values, dims), &device);
+        project(&self.down_proj, Some(&packed[2]), gated)
     }
 }
 
@@ -382,12 +465,14 @@ impl Llama {
                     k_proj: init.linear(d, kvd, config.attention_bias, device),
                     v_proj: init.linear(d, kvd, config.attention_bias, device),
                     o_proj: init.linear(qd, d, config.attention_bias, device),
+                    packed: Packed::default(),
                 },
                 post_attention_layernorm: init.norm(d, config.rms_eps, device),
                 mlp: Mlp {
                     gate_proj: init.linear(d, config.intermediate, config.mlp_bias, device),
                     up_proj: init.linear(d, config.intermediate, config.mlp_bias, device),
                     down_proj: init.linear(config.intermediate, d, config.mlp_bias, device),
+                    packed: Packed::default(),
                 },
             })
             .collect();
@@ -449,7 +534,7 @@ impl Llama {
             let x = layer.input_layernorm.forward(h.clone());
             let (q, k, v) = layer.self_attn.qkv(x, &self.config, &cos, &sin);
             let (attn, _) = Attention::attend(q, k, v, &mask, &self.config, None);
-            h = h + layer.self_attn.o_proj.forward(attn);
+            h = h + layer.self_attn.output(attn);
             let x = layer.post_attention_layernorm.forward(h.clone());
             h = h + layer.mlp.forward(x);
         }
@@ -525,6 +610,7 @@ mod tests {
             gate_proj: init.linear(cfg.hidden, cfg.intermediate, false, &device),
             up_proj: init.linear(cfg.hidden, cfg.intermediate, false, &device),
             down_proj: init.linear(cfg.intermediate, cfg.hidden, false, &device),
+            packed: Packed::default(),
         };
         let x = Tensor::<3>::random([2, 5, cfg.hidden], normal, &device);
         let gate = mlp.gate_proj.forward(x.clone());

@@ -266,7 +266,7 @@ impl Llama {
                 &mut storage.probs,
             );
             flops.matmul(Some(l), 2 * cfg.heads, n_q, cfg.head_dim, n_k);
-            h = h + layer.self_attn.o_proj.forward(attn);
+            h = h + layer.self_attn.output(attn);
             flops.matmul(Some(l), 1, n_q, qd, d);
             let x = layer.post_attention_layernorm.forward(h.clone());
             h = h + layer.mlp.forward(x);
