@@ -471,8 +471,14 @@ fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, width: Width) -> Vec<f32> {
     if out.is_empty() {
         return out;
     }
-    // Whole blocks of rows per thread; a short input stays on one.
-    let threads = rayon::current_num_threads().max(1);
+    // Whole blocks of rows per thread; a short input, or a product too small to pay for waking
+    // another thread (below 2²² multiply-adds, our choice from the bundled model's
+    // projections), stays on one.
+    let threads = if n * w.d * w.m < 1 << 22 {
+        1
+    } else {
+        rayon::current_num_threads().max(1)
+    };
     let chunk = n.div_ceil(threads).div_ceil(ROWS).max(2) * ROWS;
     use rayon::prelude::*;
     out.par_chunks_mut(chunk * w.m)
