@@ -8,6 +8,7 @@
 use burn::module::Module;
 use burn::nn::{Linear, RmsNorm};
 use burn::tensor::activation::{silu, softmax};
+use std::cell::OnceCell;
 use std::ops::Range;
 use std::sync::OnceLock;
 
@@ -74,17 +75,13 @@ impl Packed {
     }
 }
 
-/// `layer.forward(x)`: off autodiff the packed matmul with the bias added after it, as burn's
+/// `layer.forward(x)` on host rows: the packed matmul with the bias added after it, as burn's
 /// `linear` adds it (the same single rounding per value).
 ///
 /// # Shapes
-/// - x: `[B, n, d]` → `[B, n, m]`
-fn project(layer: &Linear, packed: Option<&kernels::PackedWeight>, x: Tensor<3>) -> Tensor<3> {
-    let Some(w) = packed else {
-        return layer.forward(x);
-    };
-    let (device, [b, n, _]) = (x.device(), x.dims());
-    let mut out = kernels::matmul(&host_f32(x), b * n, w);
+/// - x: `[rows, d]` → `[rows, m]`
+fn project_host(layer: &Linear, w: &kernels::PackedWeight, x: &[f32], rows: usize) -> Vec<f32> {
+    let mut out = kernels::matmul(x, rows, w);
     if let Some(bias) = &layer.bias {
         let bias = host_f32(bias.val());
         for row in out.chunks_exact_mut(w.cols()) {
@@ -93,7 +90,13 @@ fn project(layer: &Linear, packed: Option<&kernels::PackedWeight>, x: Tensor<3>)
             }
         }
     }
-    Tensor::from_data(TensorData::new(out, [b, n, w.cols()]), &device)
+    out
+}
+
+/// Host rows `[B·n, m]` as a `[B, n, m]` tensor.
+fn rows_tensor(values: Vec<f32>, [b, n]: [usize; 2], device: &Device) -> Tensor<3> {
+    let m = values.len() / (b * n).max(1);
+    Tensor::from_data(TensorData::new(values, [b, n, m]), device)
 }
 
 /// One pre-norm decoder layer.
@@ -203,12 +206,16 @@ pub(crate) fn attention_mask(
     mask
 }
 
-/// A layer's attention mask ([`attention_mask`]) on the host, for the inference kernels, and as
-/// a `[1, 1, n_q, n_k]` tensor that broadcasts over batch and heads, for autodiff.
+/// A layer's attention mask ([`attention_mask`]) on the host, for the inference kernels, and,
+/// made when first asked for, as a `[1, 1, n_q, n_k]` tensor that broadcasts over batch and
+/// heads, for burn's ops (autodiff).
 #[derive(Debug, Clone)]
 pub(crate) struct Mask {
     host: Vec<bool>,
-    tensor: Tensor<4, Bool>,
+    shape: [usize; 4],
+    device: Device,
+    /// Made on first use: only burn's ops (autodiff, the tests) read it.
+    tensor: OnceCell<Tensor<4, Bool>>,
 }
 
 impl Mask {
@@ -218,12 +225,19 @@ impl Mask {
         bidirectional_from: usize,
         device: &Device,
     ) -> Self {
-        let host = attention_mask(q_pos, k_pos, bidirectional_from);
-        let tensor = Tensor::from_data(
-            TensorData::new(host.clone(), [1, 1, q_pos.len(), k_pos.len()]),
-            device,
-        );
-        Mask { host, tensor }
+        Mask {
+            host: attention_mask(q_pos, k_pos, bidirectional_from),
+            shape: [1, 1, q_pos.len(), k_pos.len()],
+            device: device.clone(),
+            tensor: OnceCell::new(),
+        }
+    }
+
+    /// The `[1, 1, n_q, n_k]` tensor.
+    pub(crate) fn tensor(&self) -> &Tensor<4, Bool> {
+        self.tensor.get_or_init(|| {
+            Tensor::from_data(TensorData::new(self.host.clone(), self.shape), &self.device)
+        })
     }
 }
 
@@ -247,8 +261,12 @@ impl Attention {
     /// # Shapes
     /// - attn: `[B, n, N_H·hd]` → `[B, n, d]`
     pub fn output(&self, attn: Tensor<3>) -> Tensor<3> {
-        let packed = self.packed(&attn);
-        project(&self.o_proj, packed.map(|p| &p[3]), attn)
+        let Some(p) = self.packed(&attn) else {
+            return self.o_proj.forward(attn);
+        };
+        let (device, [b, n, _]) = (attn.device(), attn.dims());
+        let out = project_host(&self.o_proj, &p[3], &host_f32(attn), b * n);
+        rows_tensor(out, [b, n], &device)
     }
 
     /// Projects `x` to rotated queries `[B, n, N_H, hd]` and keys/values `[B, N_KV, n, hd]`.
@@ -260,25 +278,29 @@ impl Attention {
         sin: &Tensor<4>,
     ) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, n, _] = x.dims();
-        let packed = self.packed(&x);
-        let q = project(&self.q_proj, packed.map(|p| &p[0]), x.clone()).reshape([
-            b,
-            n,
-            cfg.heads,
-            cfg.head_dim,
-        ]);
-        let k = project(&self.k_proj, packed.map(|p| &p[1]), x.clone()).reshape([
-            b,
-            n,
-            cfg.kv_heads,
-            cfg.head_dim,
-        ]);
-        let v = project(&self.v_proj, packed.map(|p| &p[2]), x).reshape([
-            b,
-            n,
-            cfg.kv_heads,
-            cfg.head_dim,
-        ]);
+        let (q, k, v) = match self.packed(&x) {
+            Some(p) => {
+                // The input goes to the host once for all three projections.
+                let device = x.device();
+                let x = host_f32(x);
+                let rows = |layer: &Linear, w| {
+                    rows_tensor(project_host(layer, w, &x, b * n), [b, n], &device)
+                };
+                (
+                    rows(&self.q_proj, &p[0]),
+                    rows(&self.k_proj, &p[1]),
+                    rows(&self.v_proj, &p[2]),
+                )
+            }
+            None => (
+                self.q_proj.forward(x.clone()),
+                self.k_proj.forward(x.clone()),
+                self.v_proj.forward(x),
+            ),
+        };
+        let q = q.reshape([b, n, cfg.heads, cfg.head_dim]);
+        let k = k.reshape([b, n, cfg.kv_heads, cfg.head_dim]);
+        let v = v.reshape([b, n, cfg.kv_heads, cfg.head_dim]);
         let q = apply_rope(q, cos, sin);
         // [B, n, N_KV, hd] → [B, N_KV, n, hd]: the layout the cache stores.
         let k = apply_rope(k, cos, sin).swap_dims(1, 2);
@@ -306,10 +328,10 @@ impl Attention {
         if q.device().is_autodiff() {
             let probs = keep.as_ref().map(|rows| {
                 let q_rows = q.clone().narrow(1, rows.start, rows.len());
-                let mask_rows = mask.tensor.clone().narrow(2, rows.start, rows.len());
+                let mask_rows = mask.tensor().clone().narrow(2, rows.start, rows.len());
                 host_f32(Self::probabilities(q_rows, &k, &mask_rows, cfg))
             });
-            return (Self::attend_explicit(q, k, v, &mask.tensor, cfg), probs);
+            return (Self::attend_explicit(q, k, v, mask.tensor(), cfg), probs);
         }
         let n_k = k.dims()[2];
         let mut probs = Vec::new();
@@ -442,12 +464,17 @@ impl Mlp {
         let packed = self
             .packed
             .get(&[&self.gate_proj, &self.up_proj, &self.down_proj]);
-        let gate = project(&self.gate_proj, Some(&packed[0]), x.clone());
-        let up = project(&self.up_proj, Some(&packed[1]), x);
-        let (device, dims) = (gate.device(), gate.dims());
-        let values = kernels::swiglu(&host_f32(gate), &host_f32(up));
-        let gated = Tensor::from_data(TensorData::new(values, dims), &device);
-        project(&self.down_proj, Some(&packed[2]), gated)
+        // One trip to the host and back for the whole MLP.
+        let (device, [b, n, _]) = (x.device(), x.dims());
+        let x = host_f32(x);
+        let gate = project_host(&self.gate_proj, &packed[0], &x, b * n);
+        let up = project_host(&self.up_proj, &packed[1], &x, b * n);
+        let gated = kernels::swiglu(&gate, &up);
+        rows_tensor(
+            project_host(&self.down_proj, &packed[2], &gated, b * n),
+            [b, n],
+            &device,
+        )
     }
 }
 
@@ -598,10 +625,10 @@ mod tests {
             &cfg,
             Some(keep.clone()),
         );
-        let want = Attention::attend_explicit(q.clone(), k.clone(), v, &mask.tensor, &cfg);
+        let want = Attention::attend_explicit(q.clone(), k.clone(), v, mask.tensor(), &cfg);
         close(host_f32(out), host_f32(want), "attention");
         let q_rows = q.narrow(1, keep.start, keep.len());
-        let mask_rows = mask.tensor.clone().narrow(2, keep.start, keep.len());
+        let mask_rows = mask.tensor().clone().narrow(2, keep.start, keep.len());
         let want = Attention::probabilities(q_rows, &k, &mask_rows, &cfg);
         close(probs.expect("kept rows"), host_f32(want), "probabilities");
 
