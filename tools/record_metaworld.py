@@ -220,33 +220,50 @@ def dump_episode_json(meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str) -> dict:
-    import mujoco
-    import numpy as np
-    from PIL import Image
+def make_env(task: str, seed: int, cameras: list[str]):
+    """The goal-observable env of task with seed; exits if it is not 80 Hz or lacks a camera."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
-    from metaworld.policies import ENV_POLICY_MAP
 
     env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-goal-observable"](seed=seed)
-    policy = ENV_POLICY_MAP[task]()
     if abs(env.dt * CONTROL_HZ - 1.0) > 1e-9:  # frame_skip * timestep
         sys.exit(f"error: {task} steps at {1.0 / env.dt:g} Hz (frame_skip {env.frame_skip}, "
                  f"timestep {env.model.opt.timestep:g}), the tool assumes {CONTROL_HZ} Hz")
     names = [env.model.camera(i).name for i in range(env.model.ncam)]
-    for cam in args.cameras:
+    for cam in cameras:
         if cam not in names:
             sys.exit(f"error: --camera: {cam!r} is not a camera of {task}; "
                      f"it has {', '.join(names)}")
+    return env
+
+
+def upside_down(env, cam: str) -> bool:
+    """Whether camera cam renders upside down: its image-up axis points down in the world.
+
+    Decided after env.reset(), from the camera's orientation then.
+    """
+    return bool(env.data.cam_xmat[env.model.camera(cam).id].reshape(3, 3)[2, 1] < 0)
+
+
+def render_camera(renderer, env, cam: str, flip: bool):
+    """The current RGB frame (uint8 [H, W, 3]) of camera cam, turned by 180 degrees if flip."""
+    import numpy as np
+
+    renderer.update_scene(env.data, camera=cam)
+    img = renderer.render()
+    return np.ascontiguousarray(img[::-1, ::-1] if flip else img)
+
+
+def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str) -> dict:
+    import mujoco
+    import numpy as np
+    from PIL import Image
+    from metaworld.policies import ENV_POLICY_MAP
+
+    env = make_env(task, seed, args.cameras)
+    policy = ENV_POLICY_MAP[task]()
     renderer = mujoco.Renderer(env.model, IMAGE_SIZE, IMAGE_SIZE)
     obs, _ = env.reset()
-    # Cameras whose image-up axis points down in the world render upside down.
-    flip = {cam: bool(env.data.cam_xmat[env.model.camera(cam).id].reshape(3, 3)[2, 1] < 0)
-            for cam in args.cameras}
-
-    def render(cam: str) -> np.ndarray:
-        renderer.update_scene(env.data, camera=cam)
-        img = renderer.render()
-        return np.ascontiguousarray(img[::-1, ::-1] if flip[cam] else img)
+    flip = {cam: upside_down(env, cam) for cam in args.cameras}
 
     extra = round(AFTER_SUCCESS_SECONDS * args.hz)
     frames: list[dict[str, np.ndarray]] = []
@@ -254,7 +271,8 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
     proprio: list[list[float]] = []
     success_step = None
     for t in range(args.max_steps):
-        frames.append({cam: render(cam) for cam in args.cameras})
+        frames.append({cam: render_camera(renderer, env, cam, flip[cam])
+                       for cam in args.cameras})
         proprio.append([f32(v) for v in obs[:4]])
         row = [f32(v) for v in np.clip(policy.get_action(obs), -1.0, 1.0)]
         actions.append(row)

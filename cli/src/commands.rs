@@ -6,6 +6,7 @@ pub mod flops;
 pub mod init_model;
 pub mod merge;
 pub mod run;
+pub mod serve;
 pub mod sweep;
 pub mod train;
 pub mod viz;

@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use crate::commands::{backbone, eval, flops, init_model, merge, run, sweep, train, viz};
+use crate::commands::{backbone, eval, flops, init_model, merge, run, serve, sweep, train, viz};
 
 /// mimalloc keeps the buffers a forward frees for the next layer; glibc's allocator hands them
 /// back to the kernel and faults them in again, a fifth of a step on the bundled model.
@@ -34,6 +34,8 @@ enum Command {
     Flops(flops::FlopsArgs),
     /// Replay recorded episodes through a caching method and report proxies, FLOPs and latency.
     Run(run::RunArgs),
+    /// Serve the policy to a simulator or robot over openpi's websocket protocol.
+    Serve(serve::ServeArgs),
     /// Every method at every retention over a dataset: resumable, shardable, with result tables.
     Sweep(sweep::SweepArgs),
     /// Join the results of sweep shards into one and write its tables.
@@ -62,6 +64,7 @@ fn main() -> ExitCode {
         Command::Backbone(cmd) => backbone::run(cmd),
         Command::Flops(args) => flops::run(&args),
         Command::Run(args) => run::run(&args),
+        Command::Serve(args) => serve::run(&args),
         Command::Sweep(args) => sweep::run(&args),
         Command::Merge(args) => merge::run(&args),
         Command::InitModel(args) => init_model::run(&args),

@@ -11,18 +11,25 @@
 //!   alternating, into `docs/results/peer_timing.md` (needs a PyTorch environment; never part of
 //!   the tests).
 //!
+//! - `closed-loop`: every cell of the grid in closed loop on Meta-World through `tvcache serve`
+//!   and `tools/eval_metaworld.py`, beside the open-loop proxy of the same cells, into
+//!   `docs/results/closed_loop.md` (needs the driver's Python environment; never part of the
+//!   tests).
+//!
 //! xtask runs the `tvcache` binary through `cargo run` and depends on no workspace crate, so
 //! building it never builds burn.
 
 #![deny(missing_docs)]
 
 mod cargo;
+mod closed_loop;
 mod drift;
 mod flops_table;
 mod peer;
 mod reproduce;
 
 pub use cargo::{cargo, cargo_stdout};
+pub use closed_loop::{ClosedLoopArgs, Z95, closed_loop, kendall_tau_b, wilson_interval};
 pub use drift::{check_generated, is_timing};
 pub use flops_table::{MARKER, flops_tables, scaled_counts, schedule_spec};
 pub use peer::bench_peer;

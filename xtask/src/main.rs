@@ -1,4 +1,5 @@
-//! `cargo xtask ci` | `cargo xtask reproduce [--check]` | `cargo xtask bench-peer`.
+//! `cargo xtask ci` | `cargo xtask reproduce [--check]` | `cargo xtask bench-peer` |
+//! `cargo xtask closed-loop`.
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -19,9 +20,12 @@ fn main() -> ExitCode {
         ["reproduce"] => xtask::reproduce(root, false),
         ["reproduce", "--check"] => xtask::reproduce(root, true),
         ["bench-peer"] => xtask::bench_peer(root),
+        ["closed-loop", rest @ ..] => {
+            xtask::ClosedLoopArgs::parse(root, rest).and_then(|a| xtask::closed_loop(root, &a))
+        }
         _ => {
             eprintln!(
-                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer"
+                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer | cargo xtask closed-loop [--episodes-per-task N] [--seed-start S] [--query-every Q] [--max-env-steps H] [--shard I/N] [--python PATH] [--work DIR] [--report-only]"
             );
             return ExitCode::from(2);
         }

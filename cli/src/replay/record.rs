@@ -44,6 +44,9 @@ pub struct StepRecord {
     pub l1_expert: f64,
     /// Sum over executed actions of the range-normalised L1 error to the full-token model.
     pub l1_full: f64,
+    /// The predicted chunk `[chunk][A]`, in robot units (what `tvcache serve` answers for the
+    /// same observations), of which the first `executed` rows are executed.
+    pub actions: Chunk,
 }
 
 /// Routing latency by component, ms (the paper's runtime table, §V): the components sum to
@@ -131,6 +134,7 @@ impl StepRecord {
             match_full: 0,
             l1_expert: 0.0,
             l1_full: 0.0,
+            actions: out.actions.clone(),
         }
     }
 }

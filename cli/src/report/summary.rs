@@ -223,6 +223,7 @@ mod tests {
             match_full: executed,
             l1_expert: 0.0,
             l1_full: 0.0,
+            actions: Vec::new(),
         }
     }
 

@@ -1,0 +1,663 @@
+//! `cargo xtask closed-loop`: every cell of the sweep's grid in closed loop on Meta-World, beside
+//! its open-loop proxy, into `docs/results/closed_loop.{md,csv,tex}`.
+//!
+//! Per cell (method, retention) it starts `tvcache serve` on a free port, runs
+//! `tools/eval_metaworld.py` against it (one JSON line per episode, resumable), and stops the
+//! server. The grid and the open-loop figures come from `tvcache sweep` on the bundled fixtures
+//! at the same query period, so both sides describe the same cells. Everything finished is kept
+//! under the work directory: a killed run continues where it stopped, and `--shard I/N` splits
+//! the cells as `tvcache sweep --shard` does (then `--report-only` joins the shards' results).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use anyhow::{Context, Result, bail};
+use serde_json::Value;
+
+use crate::cargo;
+
+/// The tasks of the bundled fixtures and policy, which the driver runs.
+const TASKS: [&str; 6] = [
+    "button-press-topdown-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "pick-place-v3",
+    "push-v3",
+    "reach-v3",
+];
+
+/// Options of `cargo xtask closed-loop`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClosedLoopArgs {
+    /// Episodes per task and cell (the issue's minimum: 10).
+    pub episodes_per_task: usize,
+    /// First seed; the driver refuses seeds this project records with (below 1000).
+    pub seed_start: usize,
+    /// Actions executed per query (the driver's default: 4, half the chunk).
+    pub query_every: usize,
+    /// Horizon in env steps (Meta-World's `max_path_length`, 500).
+    pub max_env_steps: usize,
+    /// Shard `(i, n)`, 1-based.
+    pub shard: Option<(usize, usize)>,
+    /// The Python of the driver's virtual environment.
+    pub python: String,
+    /// Where results accumulate.
+    pub work: PathBuf,
+    /// Only write the tables from what the work directory holds.
+    pub report_only: bool,
+}
+
+impl ClosedLoopArgs {
+    /// Parses the flags after `closed-loop`.
+    pub fn parse(root: &Path, args: &[&str]) -> Result<ClosedLoopArgs> {
+        let mut a = ClosedLoopArgs {
+            episodes_per_task: 10,
+            seed_start: 1000,
+            query_every: 4,
+            max_env_steps: 500,
+            shard: None,
+            python: std::env::var("TVCACHE_EVAL_PYTHON")
+                .unwrap_or_else(|_| "/root/eval-venv/bin/python".to_owned()),
+            work: root.join("target").join("closed-loop"),
+            report_only: false,
+        };
+        let mut it = args.iter();
+        while let Some(&flag) = it.next() {
+            if flag == "--report-only" {
+                a.report_only = true;
+                continue;
+            }
+            let Some(&value) = it.next() else {
+                bail!("{flag}: expected a value");
+            };
+            let number = || -> Result<usize> {
+                value
+                    .parse()
+                    .ok()
+                    .filter(|&n: &usize| n > 0)
+                    .with_context(|| format!("{flag}: {value:?} is not a positive whole number"))
+            };
+            match flag {
+                "--episodes-per-task" => a.episodes_per_task = number()?,
+                "--seed-start" => a.seed_start = number()?,
+                "--query-every" => a.query_every = number()?,
+                "--max-env-steps" => a.max_env_steps = number()?,
+                "--python" => a.python = value.to_owned(),
+                "--work" => a.work = PathBuf::from(value),
+                "--shard" => {
+                    let parsed = value
+                        .split_once('/')
+                        .and_then(|(i, n)| Some((i.parse().ok()?, n.parse().ok()?)))
+                        .filter(|&(i, n): &(usize, usize)| i >= 1 && i <= n);
+                    a.shard = Some(parsed.with_context(|| {
+                        format!("--shard: {value:?} is not I/N with 1 <= I <= N")
+                    })?);
+                }
+                _ => bail!("unknown flag {flag:?}"),
+            }
+        }
+        Ok(a)
+    }
+
+    fn shard_name(&self) -> String {
+        match self.shard {
+            Some((i, n)) => format!("shard-{i}-of-{n}"),
+            None => "all".to_owned(),
+        }
+    }
+}
+
+/// One cell of the grid with its open-loop figures.
+#[derive(Debug, Clone, PartialEq)]
+struct Cell {
+    method: String,
+    retention: f64,
+    /// Open-loop success proxy (%), the sweep's average.
+    proxy: f64,
+    /// Open-loop fidelity (%).
+    fidelity: f64,
+}
+
+impl Cell {
+    fn file_name(&self) -> String {
+        format!(
+            "{}_r{}.jsonl",
+            self.method.replace('+', "-"),
+            self.retention
+        )
+    }
+}
+
+/// Runs the closed-loop sweep (unless `report_only`) and writes the tables.
+pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
+    let bin = args.work.join("bin").join("tvcache");
+    if !args.report_only {
+        check_python(&args.python)?;
+        // One build, copied: the cells all run the same binary even if the tree is rebuilt
+        // while the sweep runs.
+        cargo(
+            root,
+            &["build", "--release", "--quiet", "-p", "tvcache-cli"],
+        )?;
+        let target = target_dir(root)?;
+        std::fs::create_dir_all(bin.parent().unwrap_or(&args.work))?;
+        std::fs::copy(target.join("release").join("tvcache"), &bin)
+            .with_context(|| format!("copying the tvcache binary to {}", bin.display()))?;
+        let open_loop = args.work.join(args.shard_name()).join("open_loop");
+        let mut sweep = vec![
+            "sweep".to_owned(),
+            "--episodes".to_owned(),
+            "fixtures/episodes".to_owned(),
+            "--model".to_owned(),
+            "fixtures/model".to_owned(),
+            "--query-every".to_owned(),
+            args.query_every.to_string(),
+            "--out".to_owned(),
+            open_loop.to_string_lossy().into_owned(),
+        ];
+        if let Some((i, n)) = args.shard {
+            sweep.extend(["--shard".to_owned(), format!("{i}/{n}")]);
+        }
+        run(Command::new(&bin).args(&sweep).current_dir(root))?;
+        let cells = read_cells(&open_loop.join("results.jsonl"))?;
+        let cells_dir = args.work.join("cells");
+        std::fs::create_dir_all(&cells_dir)?;
+        for (i, cell) in cells.iter().enumerate() {
+            let path = cells_dir.join(cell.file_name());
+            let done = episodes(&path)?.len();
+            let wanted = TASKS.len() * args.episodes_per_task;
+            if done >= wanted {
+                eprintln!(
+                    "[{}/{}] {} r={}: done",
+                    i + 1,
+                    cells.len(),
+                    cell.method,
+                    cell.retention
+                );
+                continue;
+            }
+            eprintln!(
+                "[{}/{}] {} r={}: {done} of {wanted} episodes done, running",
+                i + 1,
+                cells.len(),
+                cell.method,
+                cell.retention
+            );
+            run_cell(root, &bin, args, cell, &path)?;
+        }
+    }
+    let mut cells = Vec::new();
+    for entry in
+        std::fs::read_dir(&args.work).with_context(|| format!("reading {}", args.work.display()))?
+    {
+        let results = entry?.path().join("open_loop").join("results.jsonl");
+        if results.exists() {
+            for cell in read_cells(&results)? {
+                if !cells.contains(&cell) {
+                    cells.push(cell);
+                }
+            }
+        }
+    }
+    if cells.is_empty() {
+        bail!(
+            "{}: no open-loop results; run without --report-only first",
+            args.work.display()
+        );
+    }
+    let mut rows = Vec::new();
+    for cell in cells {
+        let path = args.work.join("cells").join(cell.file_name());
+        let eps = episodes(&path)?;
+        rows.push(Row::new(cell, &eps));
+    }
+    sort_grid(&mut rows);
+    let results = root.join("docs").join("results");
+    for (name, text) in [
+        ("closed_loop.md", markdown(&rows, args)),
+        ("closed_loop.csv", csv(&rows)),
+        ("closed_loop.tex", latex(&rows)),
+    ] {
+        let path = results.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn check_python(python: &str) -> Result<()> {
+    let ok = Command::new(python)
+        .args(["-c", "import metaworld, mujoco, openpi_client"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        bail!(
+            "{python} cannot import metaworld, mujoco and openpi_client; make the driver's \
+             environment with `python3 -m venv /root/eval-venv && /root/eval-venv/bin/pip install \
+             -r tools/requirements-eval.txt` (Mesa: see tools/eval_metaworld.py) or pass --python"
+        );
+    }
+    Ok(())
+}
+
+fn target_dir(root: &Path) -> Result<PathBuf> {
+    let text = crate::cargo_stdout(root, &["metadata", "--format-version", "1", "--no-deps"])?;
+    let meta: Value = serde_json::from_str(&text).context("cargo metadata: output")?;
+    meta["target_directory"]
+        .as_str()
+        .map(PathBuf::from)
+        .context("cargo metadata: no target_directory")
+}
+
+fn run(cmd: &mut Command) -> Result<()> {
+    let status = cmd.status().with_context(|| format!("running {cmd:?}"))?;
+    if !status.success() {
+        bail!("{cmd:?} failed ({status})");
+    }
+    Ok(())
+}
+
+/// The server of one cell, stopped (SIGTERM, then waited for) when dropped.
+struct ServerProcess(Child);
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.0.id().to_string()])
+            .status();
+        let _ = self.0.wait();
+    }
+}
+
+fn run_cell(root: &Path, bin: &Path, args: &ClosedLoopArgs, cell: &Cell, out: &Path) -> Result<()> {
+    let retention = cell.retention.to_string();
+    let child = Command::new(bin)
+        .args([
+            "serve",
+            "--model",
+            "fixtures/model",
+            "--port",
+            "0",
+            "--quiet",
+        ])
+        .args(["--method", &cell.method, "--retention", &retention])
+        .current_dir(root)
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("starting tvcache serve")?;
+    let mut server = ServerProcess(child);
+    let stdout = server.0.stdout.take().context("tvcache serve: no stdout")?;
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line)?;
+    let port = line
+        .split("ws://")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|addr| addr.rsplit(':').next())
+        .and_then(|p| p.parse::<u16>().ok())
+        .with_context(|| format!("tvcache serve: no address in its first line {line:?}"))?;
+    let mut tasks = vec!["--tasks"];
+    tasks.extend(TASKS);
+    run(Command::new(&args.python)
+        .arg("tools/eval_metaworld.py")
+        .args(["--port", &port.to_string()])
+        .args(tasks)
+        .args(["--episodes-per-task", &args.episodes_per_task.to_string()])
+        .args(["--seed-start", &args.seed_start.to_string()])
+        .args(["--query-every", &args.query_every.to_string()])
+        .args(["--max-env-steps", &args.max_env_steps.to_string()])
+        .arg("--out")
+        .arg(out)
+        .current_dir(root))?;
+    drop(server);
+    Ok(())
+}
+
+fn read_cells(path: &Path) -> Result<Vec<Cell>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| {
+            let at = || format!("{} line {}", path.display(), i + 1);
+            let v: Value = serde_json::from_str(l).with_context(at)?;
+            let overall = &v["summary"]["overall"];
+            Ok(Cell {
+                method: v["method"]
+                    .as_str()
+                    .with_context(|| format!("{}: no method", at()))?
+                    .to_owned(),
+                retention: v["retention"]
+                    .as_f64()
+                    .with_context(|| format!("{}: no retention", at()))?,
+                proxy: overall["success_proxy"]
+                    .as_f64()
+                    .with_context(|| format!("{}: no success_proxy", at()))?,
+                fidelity: overall["fidelity"]
+                    .as_f64()
+                    .with_context(|| format!("{}: no fidelity", at()))?,
+            })
+        })
+        .collect()
+}
+
+/// The episodes of a cell file (missing file: none); a line cut short by a kill is skipped, as
+/// the driver drops it on resume.
+fn episodes(path: &Path) -> Result<Vec<Value>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .collect())
+}
+
+/// A cell's closed-loop figures.
+#[derive(Debug, Clone)]
+struct Row {
+    cell: Cell,
+    /// Per task of [`TASKS`]: successes and episodes.
+    tasks: Vec<(usize, usize)>,
+    infer_ms: f64,
+    wire_ms: f64,
+    wall_ms: f64,
+    gflops: f64,
+    effective_retention: f64,
+}
+
+impl Row {
+    fn new(cell: Cell, eps: &[Value]) -> Row {
+        let tasks = TASKS
+            .iter()
+            .map(|t| {
+                let of_task: Vec<&Value> = eps.iter().filter(|e| e["task"] == *t).collect();
+                let ok = of_task.iter().filter(|e| e["success"] == true).count();
+                (ok, of_task.len())
+            })
+            .collect();
+        // Means over queries: each episode's mean weighted by its queries.
+        let weighted = |field: &str| {
+            let (mut sum, mut n) = (0.0, 0.0);
+            for e in eps {
+                if let (Some(x), Some(q)) = (e[field].as_f64(), e["queries"].as_f64()) {
+                    sum += x * q;
+                    n += q;
+                }
+            }
+            if n > 0.0 { sum / n } else { f64::NAN }
+        };
+        Row {
+            cell,
+            tasks,
+            infer_ms: weighted("infer_ms_mean"),
+            wire_ms: weighted("wire_ms_mean"),
+            wall_ms: weighted("wall_ms_mean"),
+            gflops: weighted("flops_mean") / 1e9,
+            effective_retention: weighted("effective_retention_mean"),
+        }
+    }
+
+    fn total(&self) -> (usize, usize) {
+        self.tasks
+            .iter()
+            .fold((0, 0), |(k, n), &(dk, dn)| (k + dk, n + dn))
+    }
+
+    /// Closed-loop success over all episodes, %.
+    fn success(&self) -> f64 {
+        let (k, n) = self.total();
+        if n == 0 {
+            f64::NAN
+        } else {
+            100.0 * k as f64 / n as f64
+        }
+    }
+}
+
+fn sort_grid(rows: &mut [Row]) {
+    // Vanilla first, then by falling retention, methods in the sweep's order within one.
+    rows.sort_by(|a, b| b.cell.retention.total_cmp(&a.cell.retention));
+}
+
+/// The Wilson score interval of a binomial proportion `k/n` at `z` standard errors (Wilson 1927,
+/// "Probable inference, the law of succession, and statistical inference"):
+/// `(p̂ + z²/2n ± z·√(p̂(1−p̂)/n + z²/4n²)) / (1 + z²/n)`. With `n = 0` it is `[0, 1]`.
+pub fn wilson_interval(k: usize, n: usize, z: f64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let n_f = n as f64;
+    let p = k as f64 / n_f;
+    let z2 = z * z;
+    let centre = p + z2 / (2.0 * n_f);
+    let half = z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt();
+    let denom = 1.0 + z2 / n_f;
+    (
+        ((centre - half) / denom).max(0.0),
+        ((centre + half) / denom).min(1.0),
+    )
+}
+
+/// The normal quantile of a two-sided 95 % interval.
+pub const Z95: f64 = 1.959_963_984_540_054;
+
+/// Kendall's rank correlation τ_b of paired samples, with ties (Kendall 1945, "The treatment of
+/// ties in ranking problems"): `(n_c − n_d) / √((n_0 − n_1)(n_0 − n_2))`, `n_0 = n(n−1)/2`,
+/// `n_1`, `n_2` the pairs tied in `x`, in `y`. `None` when either side is constant or fewer
+/// than two pairs are given.
+pub fn kendall_tau_b(x: &[f64], y: &[f64]) -> Option<f64> {
+    let n = x.len().min(y.len());
+    let (mut concordant, mut discordant, mut tie_x, mut tie_y) = (0i64, 0i64, 0i64, 0i64);
+    for i in 0..n {
+        for j in i + 1..n {
+            let dx = x[i] - x[j];
+            let dy = y[i] - y[j];
+            match (dx == 0.0, dy == 0.0) {
+                (true, true) => {
+                    tie_x += 1;
+                    tie_y += 1;
+                }
+                (true, false) => tie_x += 1,
+                (false, true) => tie_y += 1,
+                (false, false) if (dx > 0.0) == (dy > 0.0) => concordant += 1,
+                (false, false) => discordant += 1,
+            }
+        }
+    }
+    let n0 = (n * n.saturating_sub(1) / 2) as i64;
+    let denom = (((n0 - tie_x) * (n0 - tie_y)) as f64).sqrt();
+    (denom > 0.0).then(|| (concordant - discordant) as f64 / denom)
+}
+
+fn interval_text(k: usize, n: usize) -> String {
+    if n == 0 {
+        return "—".to_owned();
+    }
+    let (lo, hi) = wilson_interval(k, n, Z95);
+    format!(
+        "{:.1} [{:.1}, {:.1}]",
+        100.0 * k as f64 / n as f64,
+        100.0 * lo,
+        100.0 * hi
+    )
+}
+
+fn complete(rows: &[Row], args: &ClosedLoopArgs) -> usize {
+    rows.iter()
+        .filter(|r| r.tasks.iter().all(|&(_, n)| n >= args.episodes_per_task))
+        .count()
+}
+
+fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
+    let mut s = String::from(
+        "<!-- generated by `cargo xtask closed-loop`, do not edit (needs tools/requirements-eval.txt; not part of `cargo xtask reproduce`) -->\n\n",
+    );
+    s += "**Closed-loop success on Meta-World per method and retention, beside the open-loop proxy of the same cell**\n\n";
+    s += "| Retention (%) | Method |";
+    for t in TASKS {
+        s += &format!(" {} |", t.trim_end_matches("-v3"));
+    }
+    s += " Success (%) [95 % CI] | Open-loop proxy (%) | Fidelity (%) | Eff. retention | GFLOPs | Infer (ms) | Wire (ms) | Control (Hz) |\n";
+    s += "|:--|:--|";
+    s += &"--:|".repeat(TASKS.len() + 8);
+    s += "\n";
+    for r in rows {
+        let (k, n) = r.total();
+        s += &format!("| {} | {} |", r.cell.retention * 100.0, r.cell.method);
+        for &(tk, tn) in &r.tasks {
+            s += &format!(" {tk}/{tn} |");
+        }
+        let hz = args.query_every as f64 * 1e3 / r.wall_ms;
+        s += &format!(
+            " {} | {:.2} | {:.2} | {:.4} | {:.4} | {:.1} | {:.2} | {:.0} |\n",
+            interval_text(k, n),
+            r.cell.proxy,
+            r.cell.fidelity,
+            r.effective_retention,
+            r.gflops,
+            r.infer_ms,
+            r.wire_ms,
+            hz
+        );
+    }
+    let closed: Vec<f64> = rows.iter().map(Row::success).collect();
+    let proxy: Vec<f64> = rows.iter().map(|r| r.cell.proxy).collect();
+    let fidelity: Vec<f64> = rows.iter().map(|r| r.cell.fidelity).collect();
+    let tau = |x: &[f64]| {
+        kendall_tau_b(x, &closed).map_or_else(
+            || "undefined (a constant side)".to_owned(),
+            |t| format!("{t:.3}"),
+        )
+    };
+    s += &format!(
+        "\n- Cells complete: {} of {} ({} episodes per task each: seeds {}–{}).\n",
+        complete(rows, args),
+        rows.len(),
+        args.episodes_per_task,
+        args.seed_start,
+        args.seed_start + args.episodes_per_task - 1
+    );
+    s += &format!(
+        "- Kendall τ_b across the {} cells between the open-loop proxy and closed-loop success: {}; between fidelity and closed-loop success: {}.\n",
+        rows.len(),
+        tau(&proxy),
+        tau(&fidelity)
+    );
+    s += &format!(
+        "- Per task: successes / episodes. Success: over all episodes of the cell, with the 95 % Wilson score interval. Each query executes {} actions of the chunk, each held for 4 env steps (20 Hz); an episode ends at the first env step reporting success or after {} env steps.\n",
+        args.query_every, args.max_env_steps
+    );
+    s += "- Open-loop proxy and fidelity: `tvcache sweep` on the bundled fixture episodes at the same query period (docs/method.md, \"Success proxy\").\n";
+    s += "- Eff. retention, GFLOPs: per query, as the server executed it. Infer: the server's step (routing and model); Wire: its msgpack decode + encode per request; Control: actions per second the policy side sustains, query period / client round trip (the simulator's time not included). Timings are of the run that wrote the table.\n";
+    s
+}
+
+fn csv(rows: &[Row]) -> String {
+    let mut s =
+        String::from("# generated by `cargo xtask closed-loop`, do not edit\nretention,method");
+    for t in TASKS {
+        s += &format!(",{t}_successes,{t}_episodes");
+    }
+    s += ",successes,episodes,success,success_lo,success_hi,proxy,fidelity,effective_retention,gflops,infer_ms,wire_ms,wall_ms\n";
+    for r in rows {
+        s += &format!("{},{}", r.cell.retention, r.cell.method);
+        for &(k, n) in &r.tasks {
+            s += &format!(",{k},{n}");
+        }
+        let (k, n) = r.total();
+        let (lo, hi) = wilson_interval(k, n, Z95);
+        s += &format!(
+            ",{k},{n},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3}\n",
+            r.success() / 100.0,
+            lo,
+            hi,
+            r.cell.proxy / 100.0,
+            r.cell.fidelity / 100.0,
+            r.effective_retention,
+            r.gflops,
+            r.infer_ms,
+            r.wire_ms,
+            r.wall_ms
+        );
+    }
+    s
+}
+
+fn latex(rows: &[Row]) -> String {
+    let mut s = String::from(
+        "% generated by `cargo xtask closed-loop`, do not edit\n\\begin{tabular}{llrrrr}\n\\toprule\nRetention (\\%) & Method & Success (\\%) & 95\\% CI & Proxy (\\%) & GFLOPs \\\\\n\\midrule\n",
+    );
+    for r in rows {
+        let (k, n) = r.total();
+        let (lo, hi) = wilson_interval(k, n, Z95);
+        s += &format!(
+            "{} & {} & {:.1} & [{:.1}, {:.1}] & {:.1} & {:.3} \\\\\n",
+            r.cell.retention * 100.0,
+            r.cell.method,
+            r.success(),
+            100.0 * lo,
+            100.0 * hi,
+            r.cell.proxy,
+            r.gflops
+        );
+    }
+    s += "\\bottomrule\n\\end{tabular}\n";
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_hand_computed_values() {
+        // 0/10: upper bound z²/(n + z²) = 3.8415/13.8415.
+        let (lo, hi) = wilson_interval(0, 10, Z95);
+        assert_eq!(lo, 0.0);
+        assert!((hi - 0.277_533).abs() < 1e-5, "{hi}");
+        // 5/10: centred on 0.5, half-width z·√(0.025 + z²/400)/(1 + z²/10).
+        let (lo, hi) = wilson_interval(5, 10, Z95);
+        assert!((lo - 0.236_593).abs() < 1e-5, "{lo}");
+        assert!((hi - 0.763_407).abs() < 1e-5, "{hi}");
+        assert_eq!(wilson_interval(0, 0, Z95), (0.0, 1.0));
+    }
+
+    #[test]
+    fn kendall_tau_b_counts_pairs_and_ties() {
+        assert_eq!(kendall_tau_b(&[1.0, 2.0, 3.0], &[1.0, 2.0, 3.0]), Some(1.0));
+        assert_eq!(
+            kendall_tau_b(&[1.0, 2.0, 3.0], &[3.0, 2.0, 1.0]),
+            Some(-1.0)
+        );
+        // Pairs (12) concordant, (13) concordant, (23) tied in y: n_c = 2, n_d = 0, n_0 = 3,
+        // n_1 = 0, n_2 = 1: τ_b = 2/√(3·2).
+        let t = kendall_tau_b(&[1.0, 2.0, 3.0], &[1.0, 2.0, 2.0]).expect("defined");
+        assert!((t - 2.0 / 6f64.sqrt()).abs() < 1e-12);
+        assert_eq!(kendall_tau_b(&[1.0, 2.0], &[5.0, 5.0]), None);
+        assert_eq!(kendall_tau_b(&[1.0], &[1.0]), None);
+    }
+
+    #[test]
+    fn flags_parse_and_refuse_clearly() {
+        let root = Path::new("/r");
+        let a = ClosedLoopArgs::parse(root, &["--episodes-per-task", "3", "--shard", "2/4"])
+            .expect("valid");
+        assert_eq!((a.episodes_per_task, a.shard), (3, Some((2, 4))));
+        let e = ClosedLoopArgs::parse(root, &["--shard", "5/4"]).expect_err("invalid");
+        assert_eq!(
+            e.to_string(),
+            "--shard: \"5/4\" is not I/N with 1 <= I <= N"
+        );
+        let e = ClosedLoopArgs::parse(root, &["--query-every", "0"]).expect_err("invalid");
+        assert_eq!(
+            e.to_string(),
+            "--query-every: \"0\" is not a positive whole number"
+        );
+    }
+}
