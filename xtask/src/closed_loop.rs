@@ -187,10 +187,14 @@ pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
             run_cell(root, &bin, args, cell, &path)?;
         }
     }
+    report(&args.work, &root.join("docs").join("results"), args)
+}
+
+/// Writes the tables into `out` from every shard's open-loop results and the cell files under
+/// `work`.
+fn report(work: &Path, out: &Path, args: &ClosedLoopArgs) -> Result<()> {
     let mut cells = Vec::new();
-    for entry in
-        std::fs::read_dir(&args.work).with_context(|| format!("reading {}", args.work.display()))?
-    {
+    for entry in std::fs::read_dir(work).with_context(|| format!("reading {}", work.display()))? {
         let results = entry?.path().join("open_loop").join("results.jsonl");
         if results.exists() {
             for cell in read_cells(&results)? {
@@ -203,23 +207,22 @@ pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
     if cells.is_empty() {
         bail!(
             "{}: no open-loop results; run without --report-only first",
-            args.work.display()
+            work.display()
         );
     }
     let mut rows = Vec::new();
     for cell in cells {
-        let path = args.work.join("cells").join(cell.file_name());
+        let path = work.join("cells").join(cell.file_name());
         let eps = episodes(&path)?;
         rows.push(Row::new(cell, &eps));
     }
     sort_grid(&mut rows);
-    let results = root.join("docs").join("results");
     for (name, text) in [
         ("closed_loop.md", markdown(&rows, args)),
         ("closed_loop.csv", csv(&rows)),
         ("closed_loop.tex", latex(&rows)),
     ] {
-        let path = results.join(name);
+        let path = out.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
         eprintln!("wrote {}", path.display());
     }
@@ -420,9 +423,34 @@ impl Row {
     }
 }
 
+/// The sweep's order of methods within one retention (`tvcache sweep`'s grid).
+const METHOD_ORDER: [&str; 8] = [
+    "vanilla",
+    "vla-cache",
+    "tvcache",
+    "vla-cache+head",
+    "vla-cache+layer",
+    "fastv",
+    "sparsevlm",
+    "divprune",
+];
+
+/// The sweep's grid order: falling retention (Vanilla's 100 % first), then [`METHOD_ORDER`],
+/// whatever order the shards' results were read in.
 fn sort_grid(rows: &mut [Row]) {
-    // Vanilla first, then by falling retention, methods in the sweep's order within one.
-    rows.sort_by(|a, b| b.cell.retention.total_cmp(&a.cell.retention));
+    let rank = |m: &str| {
+        METHOD_ORDER
+            .iter()
+            .position(|&o| o == m)
+            .unwrap_or(METHOD_ORDER.len())
+    };
+    rows.sort_by(|a, b| {
+        b.cell
+            .retention
+            .total_cmp(&a.cell.retention)
+            .then_with(|| rank(&a.cell.method).cmp(&rank(&b.cell.method)))
+            .then_with(|| a.cell.method.cmp(&b.cell.method))
+    });
 }
 
 /// The Wilson score interval of a binomial proportion `k/n` at `z` standard errors (Wilson 1927,
@@ -641,6 +669,68 @@ mod tests {
         assert!((t - 2.0 / 6f64.sqrt()).abs() < 1e-12);
         assert_eq!(kendall_tau_b(&[1.0, 2.0], &[5.0, 5.0]), None);
         assert_eq!(kendall_tau_b(&[1.0], &[1.0]), None);
+    }
+
+    #[test]
+    fn report_joins_shards_and_counts_episodes() {
+        let dir = std::env::temp_dir().join(format!("xtask-closed-loop-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (work, out) = (dir.join("work"), dir.join("out"));
+        let cell = |m: &str, r: f64, proxy: f64| {
+            format!(
+                "{{\"method\":\"{m}\",\"retention\":{r},\"summary\":{{\"overall\":{{\"success_proxy\":{proxy},\"fidelity\":{proxy}}}}}}}\n"
+            )
+        };
+        for (shard, text) in [
+            (
+                "shard-1-of-2",
+                cell("fastv", 0.5, 10.0) + &cell("vanilla", 1.0, 30.0),
+            ),
+            ("shard-2-of-2", cell("tvcache", 0.5, 20.0)),
+        ] {
+            std::fs::create_dir_all(work.join(shard).join("open_loop")).expect("dir");
+            std::fs::write(work.join(shard).join("open_loop/results.jsonl"), text).expect("write");
+        }
+        std::fs::create_dir_all(work.join("cells")).expect("dir");
+        std::fs::create_dir_all(&out).expect("dir");
+        // Successes per cell: vanilla 2 of 2 reach episodes, tvcache 1, fastv 0; each file ends
+        // in a line cut short by a kill, which does not count.
+        let episode = |ok: bool| {
+            format!(
+                "{{\"task\":\"reach-v3\",\"success\":{ok},\"queries\":2,\"infer_ms_mean\":10.0,\"wire_ms_mean\":0.5,\"wall_ms_mean\":12.0,\"flops_mean\":1e9,\"effective_retention_mean\":1.0}}\n"
+            )
+        };
+        for (file, oks) in [
+            ("vanilla_r1.jsonl", [true, true]),
+            ("tvcache_r0.5.jsonl", [true, false]),
+            ("fastv_r0.5.jsonl", [false, false]),
+        ] {
+            let text: String = oks.iter().map(|&ok| episode(ok)).collect();
+            std::fs::write(work.join("cells").join(file), text + "{\"task\":").expect("write");
+        }
+        let args =
+            ClosedLoopArgs::parse(Path::new("/r"), &["--episodes-per-task", "2"]).expect("args");
+        report(&work, &out, &args).expect("report");
+        let md = std::fs::read_to_string(out.join("closed_loop.md")).expect("md");
+        let rows: Vec<&str> = md
+            .lines()
+            .filter(|l| l.starts_with("| 100 ") || l.starts_with("| 50 "))
+            .collect();
+        assert_eq!(rows.len(), 3, "{md}");
+        let expected = [
+            "| 100 | vanilla | 0/0 | 0/0 | 0/0 | 0/0 | 0/0 | 2/2 | 100.0 [34.2, 100.0] | 30.00 |",
+            "| 50 | tvcache | 0/0 | 0/0 | 0/0 | 0/0 | 0/0 | 1/2 | 50.0 [9.5, 90.5] | 20.00 |",
+            "| 50 | fastv | 0/0 | 0/0 | 0/0 | 0/0 | 0/0 | 0/2 | 0.0 [0.0, 65.8] | 10.00 |",
+        ];
+        for (row, want) in rows.iter().zip(expected) {
+            assert!(row.starts_with(want), "{row}");
+        }
+        // Proxy 30 > 20 > 10 and success 100 > 50 > 0: the same order.
+        assert!(md.contains("and closed-loop success: 1.000;"), "{md}");
+        assert!(md.contains("Cells complete: 0 of 3"), "{md}");
+        let csv = std::fs::read_to_string(out.join("closed_loop.csv")).expect("csv");
+        assert!(csv.starts_with("# generated by `cargo xtask closed-loop`"));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
