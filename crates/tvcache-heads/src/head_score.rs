@@ -65,34 +65,35 @@ pub fn score_heads(
     let mut scratch = Vec::new();
     // Compiled for the CPU's widest vector unit: the row sums and entropies are the routing's
     // hot loop (bit-identical results at every width, see `vectorized`).
-    let scores = vectorized(
+    // A plain loop, not an iterator chain: a closure handed to `map` would be compiled outside
+    // the vector unit's target features (it is not inlined into `vectorized`'s function).
+    let mut scores = Vec::with_capacity(c.heads());
+    vectorized(
         #[inline(always)]
         || {
-            (0..c.heads())
-                .map(|n| {
-                    row_sums.clear();
-                    row_entropies.clear();
-                    for row in c.head(n).rows() {
-                        let slice = match row.as_slice() {
-                            Some(slice) => slice,
-                            None => {
-                                scratch.clear();
-                                scratch.extend(row.iter().copied());
-                                &scratch
-                            }
-                        };
-                        row_sums.push(lane_sum(slice));
-                        row_entropies.push(normalized_entropy(slice));
-                    }
-                    let intensity = response_intensity(&row_sums);
-                    let entropy = attention_entropy(&row_entropies);
-                    HeadScore {
-                        intensity,
-                        entropy,
-                        score: head_score(intensity, entropy, weights),
-                    }
-                })
-                .collect::<Vec<_>>()
+            for n in 0..c.heads() {
+                row_sums.clear();
+                row_entropies.clear();
+                for row in c.head(n).rows() {
+                    let slice = match row.as_slice() {
+                        Some(slice) => slice,
+                        None => {
+                            scratch.clear();
+                            scratch.extend(row.iter().copied());
+                            &scratch
+                        }
+                    };
+                    row_sums.push(lane_sum(slice));
+                    row_entropies.push(normalized_entropy(slice));
+                }
+                let intensity = response_intensity(&row_sums);
+                let entropy = attention_entropy(&row_entropies);
+                scores.push(HeadScore {
+                    intensity,
+                    entropy,
+                    score: head_score(intensity, entropy, weights),
+                });
+            }
         },
     );
     Ok(scores)

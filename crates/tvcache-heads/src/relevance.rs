@@ -30,18 +30,30 @@ pub fn token_relevance(
         }
     }
     let mut relevance = vec![0.0f32; c.vision()];
-    for &head in heads {
-        for row in c.head(head).rows() {
-            match row.as_slice() {
-                // Independent lanes: the compiler vectorises this add.
-                Some(slice) => relevance.iter_mut().zip(slice).for_each(|(v, &x)| *v += x),
-                None => relevance
-                    .iter_mut()
-                    .zip(row.iter())
-                    .for_each(|(v, &x)| *v += x),
+    // Element-wise adds in a fixed head and row order, compiled for the CPU's widest vector unit:
+    // the same bits at every width. Plain loops, so that everything is inlined into the
+    // vectorised function.
+    tvcache_types::entropy::vectorized(
+        #[inline(always)]
+        || {
+            for &head in heads {
+                for row in c.head(head).rows() {
+                    match row.as_slice() {
+                        Some(slice) => {
+                            for (v, &x) in relevance.iter_mut().zip(slice) {
+                                *v += x;
+                            }
+                        }
+                        None => {
+                            for (v, &x) in relevance.iter_mut().zip(row.iter()) {
+                                *v += x;
+                            }
+                        }
+                    }
+                }
             }
-        }
-    }
+        },
+    );
     let scale = 1.0 / heads.len() as f32;
     relevance.iter_mut().for_each(|v| *v *= scale);
     Ok(relevance)

@@ -1,6 +1,6 @@
 use ndarray::{Array2, ArrayView2, Axis};
 use tvcache_types::TextVisionAttention;
-use tvcache_types::entropy::{normalized_entropy, vectorized};
+use tvcache_types::entropy::{checked_normalized_entropy, vectorized};
 
 use crate::LayersError;
 
@@ -47,8 +47,13 @@ pub fn layer_entropy(block: ArrayView2<'_, f32>) -> Result<f32, LayersError> {
                         &scratch
                     }
                 };
-                check_row(row_index, values)?;
-                total += f64::from(normalized_entropy(values));
+                // One pass computes the entropy and checks the values; only a bad row is read
+                // again, to name its first offender.
+                let (h, ok) = checked_normalized_entropy(values);
+                if !ok {
+                    check_row(row_index, values)?;
+                }
+                total += f64::from(h);
             }
             Ok(total)
         },
@@ -59,11 +64,8 @@ pub fn layer_entropy(block: ArrayView2<'_, f32>) -> Result<f32, LayersError> {
 /// Rejects NaN, infinite and negative values, naming the first offender.
 #[inline(always)]
 fn check_row(row: usize, values: &[f32]) -> Result<(), LayersError> {
-    // A fold without early exit, which the compiler vectorises; NaN and ±∞ are outside the range.
+    // NaN and ±∞ are outside the range.
     let valid = |x: f32| (0.0..=f32::MAX).contains(&x);
-    if values.iter().fold(true, |ok, &x| ok & valid(x)) {
-        return Ok(());
-    }
     match values.iter().position(|&x| !valid(x)) {
         Some(col) => Err(LayersError::AttentionValue {
             row,

@@ -1,11 +1,12 @@
+use tvcache_types::entropy::vectorized;
 use tvcache_types::{Frame, VisualGrid};
 
 use crate::SimilarityError;
 
-/// Longest run of bytes summed in `u32` before it is folded into the `u64` totals:
-/// `65536 · 255² < 2³²`, so the narrow sums never overflow. Every patch row of a real frame is far
-/// shorter (42 bytes for 14-px patches); longer runs are split.
-const CHUNK: usize = 1 << 16;
+/// Most pixel rows summed per byte position in `u32` before the sums are folded into the patches'
+/// `u64` totals: `66 051 · 255² < 2³²`, so the narrow sums never overflow. A band of 14-px
+/// patches is 14 rows; taller patches are folded every `FOLD_ROWS` rows.
+const FOLD_ROWS: usize = (u32::MAX / (255 * 255)) as usize;
 
 /// Cosine similarity of every patch with the same patch of the previous frame, in token order:
 /// camera 0's patches first, each camera row-major (paper §III-B).
@@ -30,21 +31,22 @@ pub fn patch_similarity(
     let (rows, cols, patch) = (grid.rows(), grid.cols(), grid.patch());
     let span = patch * 3;
     let mut similarity = Vec::with_capacity(grid.num_tokens());
-    // One accumulator per patch column: a band of `patch` pixel rows is walked row by row, each
-    // row split into contiguous `patch · 3`-byte runs, one run per patch.
-    let mut sums = vec![PatchSums::default(); cols];
-    for (p, c) in prev.iter().zip(cur) {
-        for band in 0..rows {
-            sums.fill(PatchSums::default());
-            for y in band * patch..(band + 1) * patch {
-                let runs = p.row(y).chunks_exact(span).zip(c.row(y).chunks_exact(span));
-                for (acc, (before, now)) in sums.iter_mut().zip(runs) {
-                    acc.add(before, now);
+    let mut band = Band::new(grid.image_size().1 * 3, cols, span);
+    // Compiled for the CPU's widest vector unit (AVX-512 or AVX2 where present); the sums are
+    // exact integers, so every width gives the same bits.
+    vectorized(
+        #[inline(always)]
+        || {
+            for (p, c) in prev.iter().zip(cur) {
+                for r in 0..rows {
+                    band.clear();
+                    let ys = r * patch..(r + 1) * patch;
+                    band.add_rows(ys.map(|y| (p.row(y), c.row(y))), FOLD_ROWS);
+                    similarity.extend(band.patches.iter().map(|acc| cosine(acc, eps)));
                 }
             }
-            similarity.extend(sums.iter().map(|acc| cosine(acc, eps)));
-        }
-    }
+        },
+    );
     Ok(similarity)
 }
 
@@ -68,30 +70,79 @@ struct PatchSums {
     cur: u64,
 }
 
-impl PatchSums {
-    fn add(&mut self, prev: &[u8], cur: &[u8]) {
-        if prev.len() <= CHUNK {
-            self.add_run(prev, cur);
-        } else {
-            for (p, c) in prev.chunks(CHUNK).zip(cur.chunks(CHUNK)) {
-                self.add_run(p, c);
-            }
+/// One band of patches being summed: per byte position of a pixel row, the `u32` sums over the
+/// rows added since the last fold, and per patch its `u64` totals. Walking whole pixel rows keeps
+/// the hot loop contiguous (a patch row alone is only `patch · 3` bytes).
+struct Band {
+    dot: Vec<u32>,
+    prev: Vec<u32>,
+    cur: Vec<u32>,
+    span: usize,
+    patches: Vec<PatchSums>,
+}
+
+impl Band {
+    fn new(row_len: usize, cols: usize, span: usize) -> Band {
+        Band {
+            dot: vec![0; row_len],
+            prev: vec![0; row_len],
+            cur: vec![0; row_len],
+            span,
+            patches: vec![PatchSums::default(); cols],
         }
     }
 
-    /// Sums one run of at most [`CHUNK`] bytes in `u32`, which the compiler vectorises.
+    fn clear(&mut self) {
+        self.patches.fill(PatchSums::default());
+    }
+
+    /// Adds the band's pixel rows `(previous, current)`, folding every `fold_rows` rows.
     #[inline(always)]
-    fn add_run(&mut self, prev: &[u8], cur: &[u8]) {
-        let (mut dot, mut pp, mut cc) = (0u32, 0u32, 0u32);
-        for (&a, &b) in prev.iter().zip(cur) {
-            let (a, b) = (u32::from(a), u32::from(b));
-            dot += a * b;
-            pp += a * a;
-            cc += b * b;
+    fn add_rows<'a>(&mut self, rows: impl Iterator<Item = (&'a [u8], &'a [u8])>, fold_rows: usize) {
+        let mut pending = 0;
+        for (before, now) in rows {
+            for (((d, p), c), (&a, &b)) in self
+                .dot
+                .iter_mut()
+                .zip(&mut self.prev)
+                .zip(&mut self.cur)
+                .zip(before.iter().zip(now))
+            {
+                // 255² fits u16: 16-bit products are exact and cheaper to vectorise than
+                // 32-bit ones.
+                let (a, b) = (u16::from(a), u16::from(b));
+                *d += u32::from(a * b);
+                *p += u32::from(a * a);
+                *c += u32::from(b * b);
+            }
+            pending += 1;
+            if pending == fold_rows {
+                self.fold();
+                pending = 0;
+            }
         }
-        self.dot += u64::from(dot);
-        self.prev += u64::from(pp);
-        self.cur += u64::from(cc);
+        if pending > 0 {
+            self.fold();
+        }
+    }
+
+    /// Adds each patch's `span` positions to its totals and zeroes the row sums.
+    #[inline(always)]
+    fn fold(&mut self) {
+        let runs = self
+            .dot
+            .chunks_exact(self.span)
+            .zip(self.prev.chunks_exact(self.span))
+            .zip(self.cur.chunks_exact(self.span));
+        for (acc, ((d, p), c)) in self.patches.iter_mut().zip(runs) {
+            let wide = |v: &[u32]| v.iter().map(|&n| u64::from(n)).sum::<u64>();
+            acc.dot += wide(d);
+            acc.prev += wide(p);
+            acc.cur += wide(c);
+        }
+        self.dot.fill(0);
+        self.prev.fill(0);
+        self.cur.fill(0);
     }
 }
 
@@ -356,16 +407,42 @@ mod tests {
     }
 
     #[test]
-    fn long_runs_are_split_before_the_narrow_sums_overflow() {
-        // 200 000 bytes of 255: each sum is 200 000 · 65 025 = 13 005 000 000 > u32::MAX, so one
-        // u32 accumulator would wrap; split into runs of CHUNK bytes the totals are exact.
-        let bright = vec![255u8; 200_000];
-        let mut sums = PatchSums::default();
-        sums.add(&bright, &bright);
-        assert_eq!(
-            (sums.dot, sums.prev, sums.cur),
-            (13_005_000_000, 13_005_000_000, 13_005_000_000)
-        );
+    fn folding_often_gives_the_same_totals() {
+        // Three rows of two 2-px patches (12 bytes a row): folding after every row must give the
+        // totals of one fold at the end.
+        let rows: Vec<(Vec<u8>, Vec<u8>)> = (0..3u8)
+            .map(|r| {
+                let a = (0..12u8).map(|i| 250 - 7 * i - r).collect();
+                let b = (0..12u8).map(|i| 3 * i + 11 * r).collect();
+                (a, b)
+            })
+            .collect();
+        let sums = |fold_rows| {
+            let mut band = Band::new(12, 2, 6);
+            band.add_rows(rows.iter().map(|(a, b)| (&a[..], &b[..])), fold_rows);
+            band.patches
+                .iter()
+                .map(|p| (p.dot, p.prev, p.cur))
+                .collect::<Vec<_>>()
+        };
+        let by_hand: Vec<(u64, u64, u64)> = (0..2)
+            .map(|patch| {
+                let mut t = (0u64, 0u64, 0u64);
+                for (a, b) in &rows {
+                    for i in patch * 6..(patch + 1) * 6 {
+                        let (a, b) = (u64::from(a[i]), u64::from(b[i]));
+                        t = (t.0 + a * b, t.1 + a * a, t.2 + b * b);
+                    }
+                }
+                t
+            })
+            .collect();
+        assert_eq!(sums(1), by_hand);
+        assert_eq!(sums(2), by_hand);
+        assert_eq!(sums(FOLD_ROWS), by_hand);
+        // The bound: FOLD_ROWS rows of 255 fit u32, one more would not.
+        assert!(FOLD_ROWS as u64 * 65_025 <= u64::from(u32::MAX));
+        assert!((FOLD_ROWS as u64 + 1) * 65_025 > u64::from(u32::MAX));
     }
 
     fn frame_pair() -> impl Strategy<Value = (VisualGrid, Vec<u8>, Vec<u8>)> {

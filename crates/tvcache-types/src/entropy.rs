@@ -54,8 +54,19 @@ pub const LANES: usize = 16;
 /// entries, which contribute below 1e-36, count as zero).
 #[inline(always)]
 pub fn sum_and_x_ln_x(row: &[f32]) -> (f32, f32) {
+    let (s, h, _) = checked_sums(row);
+    (s, h)
+}
+
+/// [`sum_and_x_ln_x`] and, from the same pass, whether every value lies in `[0, f32::MAX]`
+/// (no NaN, no ±∞, nothing negative): a caller that must validate the row reads it once.
+#[inline(always)]
+pub fn checked_sums(row: &[f32]) -> (f32, f32, bool) {
+    // NaN and ±∞ fall outside the range; −0 is inside.
+    let valid = |x: f32| (0.0..=f32::MAX).contains(&x);
     let mut sum = [0.0f32; LANES];
     let mut xlx = [0.0f32; LANES];
+    let mut ok = [true; LANES];
     let chunks = row.chunks_exact(LANES);
     let tail = chunks.remainder();
     for chunk in chunks {
@@ -63,18 +74,21 @@ pub fn sum_and_x_ln_x(row: &[f32]) -> (f32, f32) {
             let x = chunk[i];
             sum[i] += x;
             xlx[i] += x_ln_x(x);
+            ok[i] &= valid(x);
         }
     }
     let mut s: f32 = sum.iter().sum();
     let mut h: f32 = xlx.iter().sum();
+    let mut all = ok.iter().all(|&b| b);
     for &x in tail {
         s += x;
         h += x_ln_x(x);
+        all &= valid(x);
     }
-    (s, h)
+    (s, h, all)
 }
 
-/// `Σ_j x_j ln x_j` over the positive entries of `row`.
+/// `Σ_j x_j ln x_j` alone.
 #[inline(always)]
 pub fn sum_x_ln_x(row: &[f32]) -> f32 {
     sum_and_x_ln_x(row).1
@@ -95,12 +109,24 @@ fn x_ln_x(x: f32) -> f32 {
 /// `docs/method.md`). The result is clamped to `[0, ln n]` against rounding.
 #[inline(always)]
 pub fn normalized_entropy(row: &[f32]) -> f32 {
-    let n = row.len();
+    entropy_from_sums(row.len(), sum_and_x_ln_x(row))
+}
+
+/// [`normalized_entropy`] and whether every value of the row lies in `[0, f32::MAX]`, in one
+/// pass ([`checked_sums`]); the entropy is meaningful only when the row is valid.
+#[inline(always)]
+pub fn checked_normalized_entropy(row: &[f32]) -> (f32, bool) {
+    let (s, h, ok) = checked_sums(row);
+    (entropy_from_sums(row.len(), (s, h)), ok)
+}
+
+/// `ln s − (Σ x ln x)/s` from a row's length and sums, as [`normalized_entropy`] defines it.
+#[inline(always)]
+fn entropy_from_sums(n: usize, (s, xlx): (f32, f32)) -> f32 {
     if n <= 1 {
         return 0.0;
     }
     let max = (n as f32).ln();
-    let (s, xlx) = sum_and_x_ln_x(row);
     if s.is_nan() || s < f32::MIN_POSITIVE {
         return max;
     }
