@@ -110,6 +110,14 @@ pub fn print(report: &Report) {
     report.summary.tasks.iter().for_each(row);
     row(&report.summary.overall);
     let o = &report.summary.overall;
+    let ci = |c: [f64; 2]| format!("[{:.1}, {:.1}]", c[0], c[1]);
+    println!(
+        "95 % bootstrap intervals over episodes (by task): success proxy {:.2} % {}, fidelity {:.2} % {}",
+        o.success_proxy,
+        ci(o.success_proxy_ci),
+        o.fidelity,
+        ci(o.fidelity_ci)
+    );
     println!(
         "nominal retention {:.3}, effective retention {:.4}, mean |P_reuse| {:.1}, refused reuses {}",
         c.retention, o.effective_retention, o.mean_reuse, o.forced

@@ -14,7 +14,7 @@ use tvcache_types::Retention;
 
 use crate::replay::proxy::{MatchRule, action_ranges, floored_ranges};
 use crate::replay::{Chunk, EpisodeRecord, Replayer};
-use crate::report::summary::{Summary, summarize, timing};
+use crate::report::summary::{Summary, stratify, summarize, timing};
 
 /// The flags that say what is replayed and how it is judged (shared by `run` and `sweep`).
 #[derive(Debug, Args, Clone)]
@@ -203,7 +203,7 @@ impl Session {
 
     /// Per-task and overall summaries of `records` (one per episode, in dataset order).
     pub fn summarize(&self, records: &[EpisodeRecord]) -> Summary {
-        let tasks = self
+        let tasks: Vec<_> = self
             .tasks
             .iter()
             .map(|(task, idx)| {
@@ -212,9 +212,11 @@ impl Session {
             })
             .collect();
         let all: Vec<&EpisodeRecord> = records.iter().collect();
+        let mut overall = summarize("overall", &all);
+        stratify(&mut overall, &tasks);
         Summary {
             tasks,
-            overall: summarize("overall", &all),
+            overall,
             timing: timing(records),
         }
     }

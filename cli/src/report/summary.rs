@@ -2,7 +2,9 @@
 //! over every query after the warm-up.
 
 use serde::{Deserialize, Deserializer, Serialize};
-use tvcache_types::stats::{mean, quantile};
+use tvcache_types::stats::{
+    BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_interval, mean, quantile,
+};
 
 use crate::replay::{EpisodeRecord, StepRecord};
 
@@ -33,6 +35,19 @@ pub struct TaskSummary {
     pub success_proxy: f64,
     /// Fidelity, % (the same against the full-token model).
     pub fidelity: f64,
+    /// 95 % bootstrap interval of `success_proxy` over the episodes (stratified by task for
+    /// `overall`; [`interval`]); NaN in results written before intervals were.
+    #[serde(default = "no_interval", deserialize_with = "numbers")]
+    pub success_proxy_ci: [f64; 2],
+    /// 95 % bootstrap interval of `fidelity`, as for `success_proxy_ci`.
+    #[serde(default = "no_interval", deserialize_with = "numbers")]
+    pub fidelity_ci: [f64; 2],
+    /// Each episode's success proxy, %, in dataset order (what paired comparisons resample).
+    #[serde(default)]
+    pub episode_success_proxy: Vec<f64>,
+    /// Each episode's fidelity, %, in dataset order.
+    #[serde(default)]
+    pub episode_fidelity: Vec<f64>,
     /// Mean range-normalised L1 error to the expert.
     pub l1_expert: f64,
     /// Mean range-normalised L1 error to the full-token model.
@@ -79,6 +94,29 @@ fn not_measured() -> f64 {
     f64::NAN
 }
 
+/// An interval a results file does not hold.
+fn no_interval() -> [f64; 2] {
+    [f64::NAN; 2]
+}
+
+/// The 95 % percentile bootstrap interval of the mean over the items of `groups`, resampled
+/// within each group ([`tvcache_types::stats::bootstrap_interval`] with the tables' fixed
+/// replicates and seed); NaN without items.
+pub fn interval(groups: &[&[f64]]) -> [f64; 2] {
+    bootstrap_interval(groups, 0.95, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED)
+        .map_or([f64::NAN; 2], |(lo, hi)| [lo, hi])
+}
+
+/// Gives `overall` the intervals stratified by task: tasks are fixed, their episodes vary.
+pub fn stratify(overall: &mut TaskSummary, tasks: &[TaskSummary]) {
+    let groups = |f: fn(&TaskSummary) -> &Vec<f64>| -> [f64; 2] {
+        let g: Vec<&[f64]> = tasks.iter().map(|t| f(t).as_slice()).collect();
+        interval(&g)
+    };
+    overall.success_proxy_ci = groups(|t| &t.episode_success_proxy);
+    overall.fidelity_ci = groups(|t| &t.episode_fidelity);
+}
+
 /// A number, or NaN for the `null` serde_json writes for one.
 fn number<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
@@ -97,8 +135,9 @@ fn numbers<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], 
 /// The deterministic figures of `episodes`, labelled `task`.
 pub fn summarize(task: &str, episodes: &[&EpisodeRecord]) -> TaskSummary {
     let steps: Vec<_> = episodes.iter().flat_map(|e| &e.steps).collect();
-    let rate = |f: &dyn Fn(&StepRecord) -> usize| -> f64 {
-        let per_ep: Vec<f64> = episodes
+    // Per episode, the share of its executed actions that match.
+    let rates = |f: &dyn Fn(&StepRecord) -> usize| -> Vec<f64> {
+        episodes
             .iter()
             .map(|e| {
                 let n: usize = e.steps.iter().map(|s| s.executed).sum();
@@ -109,9 +148,10 @@ pub fn summarize(task: &str, episodes: &[&EpisodeRecord]) -> TaskSummary {
                     100.0 * m as f64 / n as f64
                 }
             })
-            .collect();
-        mean(&per_ep).unwrap_or(0.0)
+            .collect()
     };
+    let proxy = rates(&|s| s.match_expert);
+    let fidelity = rates(&|s| s.match_full);
     let executed: usize = steps.iter().map(|s| s.executed).sum::<usize>().max(1);
     let per_step = |f: &dyn Fn(&StepRecord) -> f64| {
         mean(&steps.iter().map(|s| f(s)).collect::<Vec<_>>()).unwrap_or(0.0)
@@ -120,8 +160,12 @@ pub fn summarize(task: &str, episodes: &[&EpisodeRecord]) -> TaskSummary {
         task: task.to_owned(),
         episodes: episodes.len(),
         queries: steps.len(),
-        success_proxy: rate(&|s| s.match_expert),
-        fidelity: rate(&|s| s.match_full),
+        success_proxy: mean(&proxy).unwrap_or(0.0),
+        fidelity: mean(&fidelity).unwrap_or(0.0),
+        success_proxy_ci: interval(&[&proxy]),
+        fidelity_ci: interval(&[&fidelity]),
+        episode_success_proxy: proxy,
+        episode_fidelity: fidelity,
         l1_expert: steps.iter().map(|s| s.l1_expert).sum::<f64>() / executed as f64,
         l1_full: steps.iter().map(|s| s.l1_full).sum::<f64>() / executed as f64,
         effective_retention: per_step(&|s| s.effective_retention),

@@ -14,7 +14,7 @@ use tvcache_methods::Method;
 
 use crate::export::{self, Table};
 use crate::report::results::Entry;
-use crate::report::summary::{TaskSummary, WARMUP_QUERIES};
+use crate::report::summary::{TaskSummary, WARMUP_QUERIES, interval};
 
 /// Writes every table in every format into `dir`; `entries` may come in any order.
 pub fn write(dir: &Path, entries: &[Entry]) -> Result<Vec<PathBuf>> {
@@ -45,6 +45,50 @@ fn num(x: f64, decimals: usize) -> String {
     } else {
         String::new()
     }
+}
+
+/// `x` with `decimals` decimals and its interval `[lo, hi]` with one decimal fewer (none when the
+/// results predate intervals).
+fn with_ci(x: f64, ci: [f64; 2], decimals: usize) -> String {
+    let d = decimals.saturating_sub(1);
+    if ci.iter().all(|v| v.is_finite()) {
+        format!("{} [{:.d$}, {:.d$}]", num(x, decimals), ci[0], ci[1])
+    } else {
+        num(x, decimals)
+    }
+}
+
+/// A signed difference and its interval; ` *` when the interval excludes zero.
+fn delta_with_ci(d: f64, ci: Option<[f64; 2]>, decimals: usize) -> String {
+    let text = delta(d, decimals);
+    match ci.filter(|c| c.iter().all(|v| v.is_finite())) {
+        Some([lo, hi]) => {
+            let p = decimals.saturating_sub(1);
+            let mark = if lo > 0.0 || hi < 0.0 { " *" } else { "" };
+            format!("{text} [{lo:+.p$}, {hi:+.p$}]{mark}")
+        }
+        None => text,
+    }
+}
+
+/// The 95 % bootstrap interval of the mean paired difference `a − b` over episodes, resampled
+/// within each task: the same episodes under two methods. `None` when the two were not run on
+/// the same episodes.
+fn paired_ci(a: &Entry, b: &Entry, f: fn(&TaskSummary) -> &Vec<f64>) -> Option<[f64; 2]> {
+    let (ta, tb) = (&a.result.summary.tasks, &b.result.summary.tasks);
+    if ta.len() != tb.len() {
+        return None;
+    }
+    let mut groups = Vec::with_capacity(ta.len());
+    for (x, y) in ta.iter().zip(tb) {
+        let (vx, vy) = (f(x), f(y));
+        if x.task != y.task || vx.len() != vy.len() || vx.is_empty() {
+            return None;
+        }
+        groups.push(vx.iter().zip(vy).map(|(p, q)| p - q).collect::<Vec<f64>>());
+    }
+    let refs: Vec<&[f64]> = groups.iter().map(Vec::as_slice).collect();
+    Some(interval(&refs))
 }
 
 /// `a / b` with two decimals, or no value when it is undefined.
@@ -145,12 +189,12 @@ fn main(entries: &[&Entry]) -> Table {
         .map(|e| {
             let o = &e.result.summary.overall;
             let mut r = key(e);
-            r.extend(
-                names
-                    .iter()
-                    .map(|n| task(e, n).map_or_else(String::new, |t| num(t.success_proxy, 2))),
-            );
-            r.push(num(o.success_proxy, 2));
+            r.extend(names.iter().map(|n| {
+                task(e, n).map_or_else(String::new, |t| {
+                    with_ci(t.success_proxy, t.success_proxy_ci, 2)
+                })
+            }));
+            r.push(with_ci(o.success_proxy, o.success_proxy_ci, 2));
             r.push(base.map_or_else(String::new, |b| {
                 if b.success_proxy > 0.0 {
                     num(100.0 * o.success_proxy / b.success_proxy, 1)
@@ -158,7 +202,7 @@ fn main(entries: &[&Entry]) -> Table {
                     String::new()
                 }
             }));
-            r.push(num(o.fidelity, 2));
+            r.push(with_ci(o.fidelity, o.fidelity_ci, 2));
             r.push(num(o.l1_full, 4));
             r.push(num(o.effective_retention, 4));
             r.push(num(o.gflops, 4));
@@ -172,6 +216,7 @@ fn main(entries: &[&Entry]) -> Table {
         .collect();
     let mut notes = vec![
         "Success proxy (%): per task and on average over episodes, the share of executed actions within tolerance of the recorded expert's (open loop; docs/method.md); of vanilla = average / Vanilla's average.".to_owned(),
+        "[lo, hi]: 95 % percentile bootstrap interval over episodes (2 000 replicates, fixed seed; the average's resampled within each task). With two episodes a task, a task's interval spans its two episodes' rates.".to_owned(),
         "Fidelity (%): the same against the full-token model's actions; L1 to full: mean range-normalised L1 error to them.".to_owned(),
         "Eff. retention: mean fraction of visual tokens computed per layer, as executed. GFLOPs: mean per query, exact matmul count and the papers' convention; × = Vanilla's / the method's.".to_owned(),
     ];
@@ -262,29 +307,36 @@ fn ablation(entries: &[&Entry]) -> Table {
     columns.extend(
         [
             "Avg success (%)",
-            "Δ avg",
+            "Δ avg [95 % CI]",
             "Fidelity (%)",
-            "Δ fidelity",
+            "Δ fidelity [95 % CI]",
             "L1 to full",
             "Δ L1",
         ]
         .map(String::from),
     );
-    let row = |e: &Entry, vs: Option<&TaskSummary>| -> Vec<String> {
+    let row = |e: &Entry, vs: Option<&Entry>| -> Vec<String> {
         let o = &e.result.summary.overall;
         let d = |f: fn(&TaskSummary) -> f64, decimals| {
-            vs.map_or_else(String::new, |b| delta(f(o) - f(b), decimals))
+            vs.map_or_else(String::new, |b| {
+                delta(f(o) - f(&b.result.summary.overall), decimals)
+            })
+        };
+        let paired = |f: fn(&TaskSummary) -> f64, eps: fn(&TaskSummary) -> &Vec<f64>| {
+            vs.map_or_else(String::new, |b| {
+                delta_with_ci(f(o) - f(&b.result.summary.overall), paired_ci(e, b, eps), 2)
+            })
         };
         let mut r = key(e);
-        r.extend(
-            names
-                .iter()
-                .map(|n| task(e, n).map_or_else(String::new, |t| num(t.success_proxy, 2))),
-        );
-        r.push(num(o.success_proxy, 2));
-        r.push(d(|t| t.success_proxy, 2));
-        r.push(num(o.fidelity, 2));
-        r.push(d(|t| t.fidelity, 2));
+        r.extend(names.iter().map(|n| {
+            task(e, n).map_or_else(String::new, |t| {
+                with_ci(t.success_proxy, t.success_proxy_ci, 2)
+            })
+        }));
+        r.push(with_ci(o.success_proxy, o.success_proxy_ci, 2));
+        r.push(paired(|t| t.success_proxy, |t| &t.episode_success_proxy));
+        r.push(with_ci(o.fidelity, o.fidelity_ci, 2));
+        r.push(paired(|t| t.fidelity, |t| &t.episode_fidelity));
         r.push(num(o.l1_full, 4));
         r.push(d(|t| t.l1_full, 4));
         r
@@ -303,7 +355,7 @@ fn ablation(entries: &[&Entry]) -> Table {
                 .copied()
                 .find(|e| e.cell.method == m && e.cell.retention.get() == r)
         };
-        let base = at(Method::VlaCache).map(|e| &e.result.summary.overall);
+        let base = at(Method::VlaCache);
         for m in ABLATION {
             if let Some(e) = at(m) {
                 rows.push(row(e, base.filter(|_| m != Method::VlaCache)));
@@ -312,7 +364,7 @@ fn ablation(entries: &[&Entry]) -> Table {
     }
     let mut notes = vec![
         "vla-cache+head swaps in TVCache's attention-head filtering (token side), vla-cache+layer its reuse-layer selection (layer side); tvcache has both. Δ: against vla-cache at the same retention (for L1, lower is better).".to_owned(),
-        "Success proxy and fidelity as in the main table.".to_owned(),
+        "Success proxy and fidelity as in the main table, with their 95 % bootstrap intervals. Δ avg and Δ fidelity: the paired difference against vla-cache over the same episodes, with its 95 % bootstrap interval (resampled within each task); * marks a difference whose interval excludes zero.".to_owned(),
     ];
     notes.extend(config_note(entries));
     Table {
@@ -411,6 +463,10 @@ mod tests {
             queries: 20,
             success_proxy: success,
             fidelity,
+            success_proxy_ci: [f64::NAN; 2],
+            fidelity_ci: [f64::NAN; 2],
+            episode_success_proxy: Vec::new(),
+            episode_fidelity: Vec::new(),
             l1_expert: 0.0,
             l1_full: 0.0,
             effective_retention: r,
@@ -461,6 +517,45 @@ mod tests {
     }
 
     #[test]
+    fn intervals_by_hand() {
+        let mut entries = [
+            entry(Method::Vanilla, 1.0, 50.0, 100.0, 2.0, 80.0),
+            entry(Method::VlaCache, 0.5, 40.0, 95.5, 1.0, 50.0),
+            entry(Method::TvCache, 0.5, 45.0, 90.0, 0.5, 40.0),
+        ];
+        // Two episodes per task; TVCache gains 5 points on both over VLA-Cache's: the paired
+        // difference is 5 in every replicate, an interval that excludes zero. Fidelity: −10 and
+        // +0 points, an interval from −10 to 0 that does not exclude it.
+        let episodes = |e: &mut Entry, proxy: [f64; 2], fidelity: [f64; 2]| {
+            let s = &mut e.result.summary;
+            for t in s.tasks.iter_mut().chain([&mut s.overall]) {
+                t.episode_success_proxy = proxy.to_vec();
+                t.episode_fidelity = fidelity.to_vec();
+                t.success_proxy_ci = [proxy[0].min(proxy[1]), proxy[0].max(proxy[1])];
+            }
+        };
+        episodes(&mut entries[1], [30.0, 50.0], [100.0, 91.0]);
+        episodes(&mut entries[2], [35.0, 55.0], [90.0, 91.0]);
+        let tables = build(&entries);
+        let (main, ablation) = (&tables[0], &tables[2]);
+        check(column(main, 1, "reach").into(), "40.00 [30.0, 50.0]");
+        check(
+            column(main, 2, "Avg success (%)").into(),
+            "45.00 [35.0, 55.0]",
+        );
+        check(
+            column(ablation, 2, "Δ avg [95 % CI]").into(),
+            "+5.00 [+5.0, +5.0] *",
+        );
+        check(
+            column(ablation, 2, "Δ fidelity [95 % CI]").into(),
+            "-5.50 [-10.0, +0.0]",
+        );
+        // No intervals in the results (written before they were): the numbers alone.
+        check(column(main, 0, "Fidelity (%)").into(), "100.00");
+    }
+
+    #[test]
     fn ratios_and_deltas_by_hand() {
         // Given out of order: the tables put them in grid order (vanilla, vla-cache, tvcache).
         let entries = [
@@ -483,9 +578,9 @@ mod tests {
         check(column(timing, 2, "× vs vanilla (Hz)").into(), "2.00");
         // Ablation rows: vanilla, vla-cache, tvcache; deltas against vla-cache: 45 − 40, 90 − 95.5.
         check(column(ablation, 2, "Method").into(), "tvcache");
-        check(column(ablation, 2, "Δ avg").into(), "+5.00");
-        check(column(ablation, 2, "Δ fidelity").into(), "-5.50");
-        check(column(ablation, 1, "Δ avg").into(), "");
+        check(column(ablation, 2, "Δ avg [95 % CI]").into(), "+5.00");
+        check(column(ablation, 2, "Δ fidelity [95 % CI]").into(), "-5.50");
+        check(column(ablation, 1, "Δ avg [95 % CI]").into(), "");
         // Without a Vanilla cell there is nothing to divide by.
         let alone = build(&entries[..1]);
         check(column(&alone[0], 0, "× vs vanilla").into(), "");
