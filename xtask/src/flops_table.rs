@@ -66,13 +66,15 @@ pub fn schedule_spec(counts: &[usize]) -> Result<String> {
     Ok(entries.join(","))
 }
 
-/// `(exact, convention)` FLOPs of the `plan` (or `full`) part of `tvcache flops --json` output.
-fn flops_of(v: &Value, part: &str) -> Result<(f64, f64)> {
+/// `(exact, VLA-Cache code, paper appendix)` FLOPs of the `plan` (or `full`) part of
+/// `tvcache flops --json` output.
+fn flops_of(v: &Value, part: &str) -> Result<(f64, f64, f64)> {
     let exact = v[part]["exact"].as_f64();
     let conv = v[part]["convention"].as_f64();
-    match (exact, conv) {
-        (Some(e), Some(c)) => Ok((e, c)),
-        _ => bail!("tvcache flops --json: no {part}.exact / {part}.convention in {v}"),
+    let paper = v[part]["paper"].as_f64();
+    match (exact, conv, paper) {
+        (Some(e), Some(c), Some(p)) => Ok((e, c, p)),
+        _ => bail!("tvcache flops --json: no {part}.exact / .convention / .paper in {v}"),
     }
 }
 
@@ -97,7 +99,7 @@ fn percent(r: f64) -> String {
 struct Row {
     retention: f64,
     schedule: String,
-    flops: (f64, f64),
+    flops: (f64, f64, f64),
     paper: Option<f64>,
 }
 
@@ -201,7 +203,7 @@ fn bound(r: f64, flops: &mut dyn FnMut(&[String]) -> Result<Value>) -> Result<Ro
 
 fn render(
     rows: &[Row],
-    full: (f64, f64),
+    full: (f64, f64, f64),
     paper_full: f64,
     layers: usize,
     fixture_layers: Option<usize>,
@@ -211,9 +213,11 @@ fn render(
         "Schedule",
         "Exact (T)",
         "× vs full",
-        "Convention (T)",
-        "× vs full (conv.)",
-        "Paper (T)",
+        "VLA-Cache code (T)",
+        "× (VLA-Cache code)",
+        "Paper App. formula (T)",
+        "× (App. formula)",
+        "Paper Table I (T)",
         "Paper ×",
     ];
     let t = |x: f64| format!("{:.4}", x / 1e12);
@@ -228,6 +232,8 @@ fn render(
                 x(full.0, r.flops.0),
                 t(r.flops.1),
                 x(full.1, r.flops.1),
+                t(r.flops.2),
+                x(full.2, r.flops.2),
                 r.paper.map_or_else(String::new, |p| format!("{p:.4}")),
                 r.paper.map_or_else(String::new, |p| x(paper_full, p)),
             ]
@@ -238,11 +244,11 @@ fn render(
         |n| format!("the {n}-layer fixture model (OFT layer L takes layer ⌊L·{n}/{layers}⌋)"),
     );
     let notes = [
-        format!("OpenVLA-OFT dimensions (`tvcache flops --preset openvla-oft`): LLaMA-2-7B, {layers} layers, {OFT_VISUAL} visual tokens of 605. The full-token row reproduces the paper's {paper_full} T under the convention."),
+        format!("OpenVLA-OFT dimensions (`tvcache flops --preset openvla-oft`): LLaMA-2-7B, {layers} layers, {OFT_VISUAL} visual tokens of 605. The full-token row reproduces the paper's {paper_full} T with VLA-Cache's code formula; the prompt length (35 tokens, the one dimension not published) was chosen so that it does."),
         format!("Every other row is a what-if, not a measurement of OpenVLA-OFT: the methods' schedules depend on the data, so no OFT schedule follows from the retention alone. Fixture schedule: the method's mean share of visual tokens reused (and dropped) at each layer in this sweep of {depth}, applied to {OFT_VISUAL} tokens at the same relative depth, rounded. Bound: every static candidate the retention allows, ⌊(1 − r)·{OFT_VISUAL}⌋ tokens, reused from layer 0: the most caching can save at that retention."),
-        "Exact: every matmul (reused tokens still serve as keys); convention: the papers' per-layer count over processed tokens. × = full / schedule. Paper: Table I, OpenVLA-OFT.".to_owned(),
+        "Exact: every matmul (reused tokens still serve as keys). VLA-Cache code: 4nd² + 2n²d + 3ndm per layer over the computed tokens (VLA-Cache's and SparseVLM's FLOPs code). Paper App. formula: (4LD² + 2L²D) − (4L_rD² + 2L·L_rD) per layer (TVCache's appendix \"Complexity Analysis\": attention projections and scores, no MLP). × = full / schedule. Paper Table I: the figures the TVCache paper reports for OpenVLA-OFT.".to_owned(),
     ];
-    let title = "FLOPs per query at OpenVLA-OFT dimensions, against the paper's column";
+    let title = "FLOPs per query at OpenVLA-OFT dimensions, against the paper's column (schedules extrapolated from the fixture policy)";
     let mut md = format!(
         "<!-- {MARKER} -->\n\n**{title}**\n\n| {} |\n",
         columns.join(" | ")
@@ -315,8 +321,9 @@ mod tests {
             let f = if args.is_empty() { 100.0 } else { 50.0 };
             Ok(serde_json::json!({
                 "paper_full_tflops": 4.0139,
-                "full": {"exact": 100e12, "convention": 50e12},
-                "plan": {"exact": f * 1e12, "convention": f * 0.5e12, "queries": vec![0; 4]},
+                "full": {"exact": 100e12, "convention": 50e12, "paper": 40e12},
+                "plan": {"exact": f * 1e12, "convention": f * 0.5e12, "paper": f * 0.4e12,
+                         "queries": vec![0; 4]},
             }))
         };
         let results = vec![
@@ -337,12 +344,12 @@ mod tests {
         let md = &files[0].1;
         assert!(md.starts_with("<!-- generated by `cargo xtask reproduce`, do not edit -->"));
         assert!(
-            md.contains("| 50 | tvcache: fixture schedule (what-if) | 50.0000 | 2.00 | 25.0000 | 2.00 | 2.6913 | 1.49 |"),
+            md.contains("| 50 | tvcache: fixture schedule (what-if) | 50.0000 | 2.00 | 25.0000 | 2.00 | 20.0000 | 2.00 | 2.6913 | 1.49 |"),
             "{md}"
         );
         assert!(
             md.contains(
-                "| 100 | full tokens (vanilla) | 100.0000 | 1.00 | 50.0000 | 1.00 | 4.0139 | 1.00 |"
+                "| 100 | full tokens (vanilla) | 100.0000 | 1.00 | 50.0000 | 1.00 | 40.0000 | 1.00 | 4.0139 | 1.00 |"
             ),
             "{md}"
         );

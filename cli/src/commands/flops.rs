@@ -84,9 +84,10 @@ pub fn run(args: &FlopsArgs) -> Result<()> {
             "preset": preset.name,
             "tokens": preset.tokens(),
             "paper_full_tflops": preset.paper_tflops,
-            "full": {"exact": full.total(), "convention": full.convention_total()},
+            "full": {"exact": full.total(), "convention": full.convention_total(),
+                     "paper": full.paper_total()},
             "plan": {"exact": plan.total(), "convention": plan.convention_total(),
-                     "queries": plan.queries, "keys": plan.keys},
+                     "paper": plan.paper_total(), "queries": plan.queries, "keys": plan.keys},
         });
         println!("{}", serde_json::to_string_pretty(&value)?);
         return Ok(());
@@ -105,31 +106,38 @@ pub fn run(args: &FlopsArgs) -> Result<()> {
         preset.action
     );
     println!(
-        "{:>5} {:>7} {:>7} {:>14} {:>14}",
-        "layer", "queries", "keys", "exact (G)", "convention (G)"
+        "{:>5} {:>7} {:>7} {:>14} {:>16} {:>14}",
+        "layer", "queries", "keys", "exact (G)", "VLA-Cache (G)", "paper (G)"
     );
     for l in 0..cfg.layers {
         println!(
-            "{l:>5} {:>7} {:>7} {:>14.3} {:>14.3}",
+            "{l:>5} {:>7} {:>7} {:>14.3} {:>16.3} {:>14.3}",
             plan.queries[l],
             plan.keys[l],
             plan.layers[l] as f64 / 1e9,
-            plan.convention[l] / 1e9
+            plan.convention[l] / 1e9,
+            plan.paper[l] / 1e9
         );
     }
     let t = |x: f64| x / 1e12;
     println!(
-        "full tokens: exact {:.4} T, convention {:.4} T (paper: {:.4} T)",
+        "full tokens: exact {:.4} T, VLA-Cache code {:.4} T (the paper's Table I: {:.4} T), paper App. formula {:.4} T",
         t(full.total() as f64),
         t(full.convention_total()),
-        preset.paper_tflops
+        preset.paper_tflops,
+        t(full.paper_total())
     );
     println!(
-        "this plan:   exact {:.4} T ({:.2}× fewer), convention {:.4} T ({:.2}× fewer)",
+        "this plan:   exact {:.4} T ({:.2}× fewer), VLA-Cache code {:.4} T ({:.2}× fewer), paper App. formula {:.4} T ({:.2}× fewer)",
         t(plan.total() as f64),
         full.total() as f64 / plan.total() as f64,
         t(plan.convention_total()),
-        full.convention_total() / plan.convention_total()
+        full.convention_total() / plan.convention_total(),
+        t(plan.paper_total()),
+        full.paper_total() / plan.paper_total()
+    );
+    println!(
+        "VLA-Cache code: 4nd² + 2n²d + 3ndm per layer over the computed tokens; paper App.: (4LD² + 2L²D) − (4L_rD² + 2L·L_rD) per layer, no MLP term"
     );
     Ok(())
 }

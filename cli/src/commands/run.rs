@@ -82,7 +82,7 @@ pub fn print(report: &Report) {
         c.method, c.retention, c.replay.episodes, c.replay.model
     );
     println!(
-        "{:<24} {:>4} {:>7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9}",
+        "{:<24} {:>4} {:>7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9} {:>9}",
         "task",
         "eps",
         "queries",
@@ -91,11 +91,12 @@ pub fn print(report: &Report) {
         "L1 expert",
         "eff. ret.",
         "GFLOPs",
-        "conv. G"
+        "VLA-C. G",
+        "paper G"
     );
     let row = |t: &TaskSummary| {
         println!(
-            "{:<24} {:>4} {:>7} {:>9.2} {:>9.2} {:>10.4} {:>10.4} {:>9.3} {:>9.3}",
+            "{:<24} {:>4} {:>7} {:>9.2} {:>9.2} {:>10.4} {:>10.4} {:>9.3} {:>9.3} {:>9.3}",
             t.task,
             t.episodes,
             t.queries,
@@ -104,12 +105,16 @@ pub fn print(report: &Report) {
             t.l1_expert,
             t.effective_retention,
             t.gflops,
-            t.gflops_convention
+            t.gflops_convention,
+            t.gflops_paper
         );
     };
     report.summary.tasks.iter().for_each(row);
     row(&report.summary.overall);
     let o = &report.summary.overall;
+    println!(
+        "GFLOPs per query: exact (every executed matmul), VLA-Cache code (4nd² + 2n²d + 3ndm per layer), paper App. ((4LD² + 2L²D) − (4L_rD² + 2L·L_rD) per layer)"
+    );
     let ci = |c: [f64; 2]| format!("[{:.1}, {:.1}]", c[0], c[1]);
     println!(
         "95 % bootstrap intervals over episodes (by task): success proxy {:.2} % {}, fidelity {:.2} % {}",

@@ -20,8 +20,10 @@ pub struct StepRecord {
     pub routing_ms: RoutingMs,
     /// Exact FLOPs executed.
     pub flops: u64,
-    /// FLOPs under the papers' convention.
+    /// FLOPs by VLA-Cache's code formula.
     pub flops_convention: f64,
+    /// FLOPs by the paper's appendix formula.
+    pub flops_paper: f64,
     /// Mean fraction of visual tokens computed per layer, as executed.
     pub effective_retention: f64,
     /// The sizes of the routing decision's sets.
@@ -119,6 +121,7 @@ impl StepRecord {
             routing_ms: out.timings.routing.into(),
             flops: out.flops.total(),
             flops_convention: out.flops.convention_total(),
+            flops_paper: out.flops.paper_total(),
             effective_retention: out.plan.effective_retention(),
             sets: SetSizes {
                 p_static: stats.static_count(),

@@ -56,8 +56,12 @@ pub struct TaskSummary {
     pub effective_retention: f64,
     /// Mean exact FLOPs per query, G.
     pub gflops: f64,
-    /// Mean FLOPs per query under the papers' convention, G.
+    /// Mean FLOPs per query by VLA-Cache's code formula, G.
     pub gflops_convention: f64,
+    /// Mean FLOPs per query by the paper's appendix formula, G (NaN in results written before it
+    /// was counted).
+    #[serde(default = "not_measured", deserialize_with = "number")]
+    pub gflops_paper: f64,
     /// Mean |P_reuse| per query.
     pub mean_reuse: f64,
     /// Reuses the cache refused, in all.
@@ -171,6 +175,7 @@ pub fn summarize(task: &str, episodes: &[&EpisodeRecord]) -> TaskSummary {
         effective_retention: per_step(&|s| s.effective_retention),
         gflops: per_step(&|s| s.flops as f64 / 1e9),
         gflops_convention: per_step(&|s| s.flops_convention / 1e9),
+        gflops_paper: per_step(&|s| s.flops_paper / 1e9),
         mean_reuse: per_step(&|s| s.sets.p_reuse as f64),
         forced: steps.iter().map(|s| s.forced).sum(),
     }
@@ -252,6 +257,7 @@ mod tests {
             routing_ms: RoutingMs::default(),
             flops: 2_000_000_000,
             flops_convention: 1e9,
+            flops_paper: 1e9,
             effective_retention: 0.5,
             sets: SetSizes {
                 p_static: 4,

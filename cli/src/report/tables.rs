@@ -164,7 +164,8 @@ fn key(e: &Entry) -> Vec<String> {
 }
 
 /// Table I's deterministic half: success proxy per task and on average, fidelity, L1 error to
-/// the full-token model, effective retention, FLOPs exact and by convention with reductions.
+/// the full-token model, effective retention, FLOPs exact and by the two published formulas
+/// with reductions.
 fn main(entries: &[&Entry]) -> Table {
     let names = tasks(entries);
     let base = vanilla(entries).map(|v| &v.result.summary.overall);
@@ -179,8 +180,10 @@ fn main(entries: &[&Entry]) -> Table {
             "Eff. retention",
             "GFLOPs",
             "× vs vanilla",
-            "GFLOPs (conv.)",
-            "× vs vanilla (conv.)",
+            "GFLOPs (VLA-Cache code)",
+            "× vs vanilla (VLA-Cache code)",
+            "GFLOPs (paper App.)",
+            "× vs vanilla (paper App.)",
         ]
         .map(String::from),
     );
@@ -211,6 +214,8 @@ fn main(entries: &[&Entry]) -> Table {
             r.push(base.map_or_else(String::new, |b| {
                 ratio(b.gflops_convention, o.gflops_convention)
             }));
+            r.push(num(o.gflops_paper, 4));
+            r.push(base.map_or_else(String::new, |b| ratio(b.gflops_paper, o.gflops_paper)));
             r
         })
         .collect();
@@ -218,7 +223,7 @@ fn main(entries: &[&Entry]) -> Table {
         "Success proxy (%): per task and on average over episodes, the share of executed actions within tolerance of the recorded expert's (open loop; docs/method.md); of vanilla = average / Vanilla's average.".to_owned(),
         "[lo, hi]: 95 % percentile bootstrap interval over episodes (2 000 replicates, fixed seed; the average's resampled within each task). With two episodes a task, a task's interval spans its two episodes' rates.".to_owned(),
         "Fidelity (%): the same against the full-token model's actions; L1 to full: mean range-normalised L1 error to them.".to_owned(),
-        "Eff. retention: mean fraction of visual tokens computed per layer, as executed. GFLOPs: mean per query, exact matmul count and the papers' convention; × = Vanilla's / the method's.".to_owned(),
+        "Eff. retention: mean fraction of visual tokens computed per layer, as executed. GFLOPs: mean per query; exact: every executed matmul (backbone, patch embedding, action head); VLA-Cache code: 4nd² + 2n²d + 3ndm per layer over the computed tokens (VLA-Cache's FLOPs code, the formula of the papers' 4.0139 T); paper App.: (4LD² + 2L²D) − (4L_rD² + 2L·L_rD) per layer (TVCache's complexity analysis: projections and attention, no MLP). × = Vanilla's / the method's.".to_owned(),
     ];
     notes.extend(config_note(entries));
     Table {
@@ -472,6 +477,7 @@ mod tests {
             effective_retention: r,
             gflops,
             gflops_convention: gflops / 2.0,
+            gflops_paper: gflops / 4.0,
             mean_reuse: 0.0,
             forced: 0,
         };
@@ -567,10 +573,14 @@ mod tests {
         let (main, timing, ablation) = (&tables[0], &tables[1], &tables[2]);
         check(column(main, 0, "Method").into(), "vanilla");
         check(column(main, 2, "Method").into(), "tvcache");
-        // 45 / 50 = 90 % of Vanilla's average; 2 / 0.5 = 4× fewer FLOPs, the same by convention.
+        // 45 / 50 = 90 % of Vanilla's average; 2 / 0.5 = 4× fewer FLOPs, the same by both formulas.
         check(column(main, 2, "of vanilla (%)").into(), "90.0");
         check(column(main, 2, "× vs vanilla").into(), "4.00");
-        check(column(main, 2, "× vs vanilla (conv.)").into(), "4.00");
+        check(
+            column(main, 2, "× vs vanilla (VLA-Cache code)").into(),
+            "4.00",
+        );
+        check(column(main, 2, "× vs vanilla (paper App.)").into(), "4.00");
         check(column(main, 1, "reach").into(), "40.00");
         // 80 ms / 40 ms = 2× faster; 25 Hz / 12.5 Hz = 2× the control rate.
         check(column(timing, 2, "× vs vanilla").into(), "2.00");

@@ -1,13 +1,17 @@
-//! FLOP accounting, two ways side by side.
+//! FLOP accounting, three ways side by side, each named for its source.
 //!
 //! - **Exact**: every matrix multiply the forward executes adds `2·m·n·k` (one multiply and one
 //!   add per term), counted at the call site from the shapes actually used. Element-wise work
 //!   (norms, RoPE, softmax, SiLU, residual adds, biases, masks) is not counted: it is `O(n·d)`
 //!   against the `O(n·d²)` of the matmuls, and no paper counts it either.
-//! - **Papers' convention** (VLA-Cache's and SparseVLM's FLOPs code, paper §VI eq. 5): per layer
-//!   `4·n·d² + 2·n²·d + 3·n·d·m` over the `n` tokens the layer processes. It counts
-//!   multiply-adds once, assumes full multi-head K/V, and charges attention as `n²` — so it
-//!   undercounts attention to cached keys, which reused tokens still provide.
+//! - **VLA-Cache code** (`convention`; VLA-Cache's and SparseVLM's FLOPs code): per layer
+//!   `4·n·d² + 2·n²·d + 3·n·d·m` over the `n` tokens the layer computes. It counts multiply-adds
+//!   once, assumes full multi-head K/V, and charges attention as `n²`, so it undercounts the
+//!   attention of computed queries to cached keys. The full-token OpenVLA-OFT figure the papers
+//!   print (4.0139 T) is this formula.
+//! - **Paper formula** (`paper`; TVCache's appendix "Complexity Analysis"): per layer
+//!   `(4·L·D² + 2·L²·D) − (4·L_r·D² + 2·L·L_r·D)` for `L` tokens of which `L_r` are reused, i.e.
+//!   the attention projections and scores only, no MLP term.
 
 use crate::config::LlamaConfig;
 
@@ -18,8 +22,10 @@ pub struct FlopCount {
     pub layers: Vec<u64>,
     /// Exact matmul FLOPs outside the decoder layers (patch embedding, action head).
     pub outside: u64,
-    /// The papers' convention for each layer.
+    /// VLA-Cache's code formula for each layer.
     pub convention: Vec<f64>,
+    /// The paper's appendix formula for each layer.
+    pub paper: Vec<f64>,
     /// Queries processed by each layer.
     pub queries: Vec<usize>,
     /// Keys attended to by each layer.
@@ -33,6 +39,7 @@ impl FlopCount {
             layers: vec![0; layers],
             outside: 0,
             convention: vec![0.0; layers],
+            paper: vec![0.0; layers],
             queries: vec![0; layers],
             keys: vec![0; layers],
         }
@@ -53,9 +60,23 @@ impl FlopCount {
         self.layers.iter().sum::<u64>() + self.outside
     }
 
-    /// The papers' convention summed over layers.
+    /// VLA-Cache's code formula summed over layers.
     pub fn convention_total(&self) -> f64 {
         self.convention.iter().sum()
+    }
+
+    /// The paper's appendix formula summed over layers.
+    pub fn paper_total(&self) -> f64 {
+        self.paper.iter().sum()
+    }
+
+    /// Records the two formula counts of layer `l`, which computed `n_q` queries against `n_k`
+    /// keys, for a backbone of width `d` and MLP width `m`.
+    pub fn formulas(&mut self, l: usize, n_q: usize, n_k: usize, d: usize, m: usize) {
+        self.convention[l] = convention_layer_flops(n_q, d, m);
+        self.paper[l] = paper_layer_flops(n_q, n_k, d);
+        self.queries[l] = n_q;
+        self.keys[l] = n_k;
     }
 }
 
@@ -78,11 +99,21 @@ pub fn exact_layer_flops(cfg: &LlamaConfig, n_q: usize, n_k: usize) -> u64 {
         + 3 * matmul_flops(1, n_q, d, cfg.intermediate)
 }
 
-/// The papers' per-layer cost `4·n·d² + 2·n²·d + 3·n·d·m` (VLA-Cache / SparseVLM FLOPs code;
-/// paper §VI eq. 5 without the MLP term) for `n` processed tokens.
+/// VLA-Cache's per-layer cost `4·n·d² + 2·n²·d + 3·n·d·m` for `n` computed tokens (the FLOPs code
+/// of VLA-Cache and SparseVLM; the formula behind the papers' 4.0139 T for OpenVLA-OFT).
 pub fn convention_layer_flops(n: usize, d: usize, m: usize) -> f64 {
     let (n, d, m) = (n as f64, d as f64, m as f64);
     4.0 * n * d * d + 2.0 * n * n * d + 3.0 * n * d * m
+}
+
+/// `C = (4·L·D² + 2·L²·D) − (4·L_r·D² + 2·L·L_r·D)`  (TVCache paper, appendix "Complexity
+/// Analysis", C_base − S_cache) for a layer holding `L = n_k` tokens of which `L_r = n_k − n_q`
+/// are reused: it equals `4·n_q·D² + 2·n_k·n_q·D`, the Q/K/V/O projections of the computed tokens
+/// and their attention to every token, with no MLP term. A pruned token is no longer among the
+/// `L` (our reading: the appendix treats reuse only).
+pub fn paper_layer_flops(n_q: usize, n_k: usize, d: usize) -> f64 {
+    let (l, l_r, d) = (n_k as f64, n_k.saturating_sub(n_q) as f64, d as f64);
+    (4.0 * l * d * d + 2.0 * l * l * d) - (4.0 * l_r * d * d + 2.0 * l * l_r * d)
 }
 
 /// The dimensions of a published backbone and its benchmark sequence, for the calculator.
@@ -162,9 +193,7 @@ pub fn schedule_flops(
         let n_k = tokens.saturating_sub(x);
         let n_q = n_k.saturating_sub(r);
         count.layers[l] = exact_layer_flops(cfg, n_q, n_k);
-        count.convention[l] = convention_layer_flops(n_q, cfg.hidden, cfg.intermediate);
-        count.queries[l] = n_q;
-        count.keys[l] = n_k;
+        count.formulas(l, n_q, n_k, cfg.hidden, cfg.intermediate);
     }
     count
 }
@@ -201,6 +230,45 @@ mod tests {
     fn convention_by_hand() {
         // n = 2, d = 3, m = 5: 4·2·9 + 2·4·3 + 3·2·3·5 = 72 + 24 + 90.
         assert_eq!(convention_layer_flops(2, 3, 5), 186.0);
+    }
+
+    #[test]
+    fn paper_formula_by_hand() {
+        // L = 5 tokens, L_r = 2 reused, D = 3: C_base = 4·5·9 + 2·25·3 = 180 + 150 = 330,
+        // S_cache = 4·2·9 + 2·5·2·3 = 72 + 60 = 132, C = 198 = 4·3·9 + 2·5·3·3.
+        assert_eq!(paper_layer_flops(3, 5, 3), 198.0);
+        // Nothing reused: the base cost.
+        assert_eq!(paper_layer_flops(5, 5, 3), 330.0);
+    }
+
+    #[test]
+    fn the_three_counts_of_one_small_schedule_by_hand() {
+        // d = 4, m = 6, 2 heads of 2, K/V 1 head (so exact and the formulas differ), 2 layers,
+        // 5 tokens; layer 1 reuses 2 of them (3 queries against 5 keys).
+        let cfg = LlamaConfig {
+            hidden: 4,
+            intermediate: 6,
+            layers: 2,
+            heads: 2,
+            kv_heads: 1,
+            head_dim: 2,
+            rms_eps: 1e-6,
+            rope_theta: 1e4,
+            max_positions: 16,
+            attention_bias: false,
+            mlp_bias: false,
+        };
+        let c = schedule_flops(&cfg, 5, &[0, 2], &[0, 0]);
+        // Exact, layer 0 (5 × 5): q 2·5·4·4 = 160, k+v 2·(2·5·4·2) = 160, o 160,
+        // attention 2·(2·2·5·2·5) = 400, MLP 3·(2·5·4·6) = 720: 1600. Layer 1 (3 × 5): 96 + 96 +
+        // 96 + 240 + 432 = 960.
+        assert_eq!(c.layers, vec![1600, 960]);
+        // VLA-Cache code: 4·5·16 + 2·25·4 + 3·5·4·6 = 320 + 200 + 360 = 880; with n = 3:
+        // 192 + 72 + 216 = 480.
+        assert_eq!(c.convention, vec![880.0, 480.0]);
+        // Paper: 4·5·16 + 2·25·4 = 520; 4·3·16 + 2·5·3·4 = 192 + 120 = 312.
+        assert_eq!(c.paper, vec![520.0, 312.0]);
+        assert_eq!((c.convention_total(), c.paper_total()), (1360.0, 832.0));
     }
 
     #[test]

@@ -17,7 +17,7 @@ use tvcache_types::entropy::{sum_x_ln_x, vectorized};
 use tvcache_types::{CaptureRequest, Fate, LayerAttention, Plan, TokenLayout};
 
 use crate::ModelError;
-use crate::flops::{FlopCount, convention_layer_flops};
+use crate::flops::FlopCount;
 use crate::llama::{Attention, Llama, Mask, host_f32, index_tensor};
 
 /// Per-layer keys and values of every visual token, post-RoPE, on the host (where the attention
@@ -271,9 +271,7 @@ impl Llama {
             let x = layer.post_attention_layernorm.forward(h.clone());
             h = h + layer.mlp.forward(x);
             flops.matmul(Some(l), 3, n_q, d, cfg.intermediate);
-            flops.convention[l] = convention_layer_flops(n_q, d, cfg.intermediate);
-            flops.queries[l] = n_q;
-            flops.keys[l] = n_k;
+            flops.formulas(l, n_q, n_k, d, cfg.intermediate);
 
             if let Some(rows) = keep {
                 let start = Instant::now();

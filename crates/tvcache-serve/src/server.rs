@@ -506,13 +506,14 @@ fn encode_actions(w: &mut Writer, out: &StepOutput) {
 fn encode_routing(w: &mut Writer, out: &StepOutput, method: Method, retention: Retention) {
     let reused = out.reused_per_layer();
     let dropped = out.dropped_per_layer();
-    w.map(11);
+    w.map(12);
     w.str("method").str(&method.to_string());
     w.str("retention").f64(retention.get());
     w.str("effective_retention")
         .f64(out.plan.effective_retention());
     w.str("flops").uint(out.flops.total());
     w.str("flops_convention").f64(out.flops.convention_total());
+    w.str("flops_paper").f64(out.flops.paper_total());
     w.str("static").uint(out.stats.static_count() as u64);
     w.str("task").uint(out.stats.task_count() as u64);
     // Plans are nested: what is reused (dropped) at some layer is so at the last one.
