@@ -247,7 +247,7 @@ fn the_drift_check_fails_on_a_hand_edited_table_and_passes_on_a_fresh_one() {
     let fresh = scratch("fresh");
     sweep(&fresh, &[]);
     let tables = fresh.join("tables");
-    assert_eq!(xtask::check_generated(&committed, &tables).unwrap(), 6);
+    assert_eq!(xtask::check_generated(&committed, &tables).unwrap(), 9);
 
     // Timing tables differ between runs and are not checked.
     std::fs::write(committed.join("main_timing.md"), "edited\n").unwrap();
@@ -312,4 +312,46 @@ fn bad_flags_exit_1_with_one_line_naming_the_value() {
     check("--methods", "fastest");
     check("--retentions", "0");
     check("--retentions", "1.5");
+}
+
+#[test]
+fn cost_axis_cells_join_the_matched_cost_table_and_stay_out_of_the_nominal_ones() {
+    let dir = scratch("cost-axis");
+    let o = tvcache(&[
+        "sweep",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--methods",
+        "tvcache,fastv",
+        "--retentions",
+        "0.5",
+        "--cost-retentions",
+        "0.75,0.125",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<Value> = std::fs::read_to_string(dir.join("results.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // Vanilla, then two methods at three retentions; only 0.75 and 0.125 are the cost axis.
+    assert_eq!(lines.len(), 7);
+    for l in &lines {
+        let r = l["retention"].as_f64().unwrap();
+        let cost = l["cost_axis"].as_bool().unwrap();
+        assert_eq!(cost, r == 0.75 || r == 0.125, "{l}");
+    }
+    let main = std::fs::read_to_string(dir.join("tables/main.md")).unwrap();
+    assert!(main.contains("| 50 | tvcache |"), "{main}");
+    assert!(
+        !main.contains("| 75 |") && !main.contains("| 12.5 |"),
+        "{main}"
+    );
+    let matched = std::fs::read_to_string(dir.join("tables/matched_cost.md")).unwrap();
+    for level in ["| 80 | tvcache |", "| 60 | fastv |", "| 40 | fastv |"] {
+        assert!(matched.contains(level), "{level} not in {matched}");
+    }
+    assert!(dir.join("plots/pareto_fidelity.svg").exists());
 }

@@ -117,6 +117,9 @@ struct Cell {
     proxy: f64,
     /// Open-loop fidelity (%).
     fidelity: f64,
+    /// Their 95 % bootstrap intervals (NaN when the sweep's results predate them).
+    proxy_ci: [f64; 2],
+    fidelity_ci: [f64; 2],
 }
 
 impl Cell {
@@ -198,7 +201,8 @@ fn report(work: &Path, out: &Path, args: &ClosedLoopArgs) -> Result<()> {
         let results = entry?.path().join("open_loop").join("results.jsonl");
         if results.exists() {
             for cell in read_cells(&results)? {
-                if !cells.contains(&cell) {
+                let known = |c: &Cell| c.method == cell.method && c.retention == cell.retention;
+                if !cells.iter().any(known) {
                     cells.push(cell);
                 }
             }
@@ -328,6 +332,10 @@ fn read_cells(path: &Path) -> Result<Vec<Cell>> {
             let at = || format!("{} line {}", path.display(), i + 1);
             let v: Value = serde_json::from_str(l).with_context(at)?;
             let overall = &v["summary"]["overall"];
+            let ci = |field: &str| -> [f64; 2] {
+                let bound = |i: usize| overall[field][i].as_f64().unwrap_or(f64::NAN);
+                [bound(0), bound(1)]
+            };
             Ok(Cell {
                 method: v["method"]
                     .as_str()
@@ -342,6 +350,8 @@ fn read_cells(path: &Path) -> Result<Vec<Cell>> {
                 fidelity: overall["fidelity"]
                     .as_f64()
                     .with_context(|| format!("{}: no fidelity", at()))?,
+                proxy_ci: ci("success_proxy_ci"),
+                fidelity_ci: ci("fidelity_ci"),
             })
         })
         .collect()
@@ -503,6 +513,15 @@ pub fn kendall_tau_b(x: &[f64], y: &[f64]) -> Option<f64> {
     (denom > 0.0).then(|| (concordant - discordant) as f64 / denom)
 }
 
+/// `x` with its bootstrap interval, or alone when the results predate intervals.
+fn with_ci(x: f64, ci: [f64; 2]) -> String {
+    if ci.iter().all(|v| v.is_finite()) {
+        format!("{x:.2} [{:.1}, {:.1}]", ci[0], ci[1])
+    } else {
+        format!("{x:.2}")
+    }
+}
+
 fn interval_text(k: usize, n: usize) -> String {
     if n == 0 {
         return "—".to_owned();
@@ -543,10 +562,10 @@ fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
         }
         let hz = args.query_every as f64 * 1e3 / r.wall_ms;
         s += &format!(
-            " {} | {:.2} | {:.2} | {:.4} | {:.4} | {:.1} | {:.2} | {:.0} |\n",
+            " {} | {} | {} | {:.4} | {:.4} | {:.1} | {:.2} | {:.0} |\n",
             interval_text(k, n),
-            r.cell.proxy,
-            r.cell.fidelity,
+            with_ci(r.cell.proxy, r.cell.proxy_ci),
+            with_ci(r.cell.fidelity, r.cell.fidelity_ci),
             r.effective_retention,
             r.gflops,
             r.infer_ms,
@@ -581,7 +600,7 @@ fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
         "- Per task: successes / episodes. Success: over all episodes of the cell, with the 95 % Wilson score interval. Each query executes {} actions of the chunk, each held for 4 env steps (20 Hz); an episode ends at the first env step reporting success or after {} env steps.\n",
         args.query_every, args.max_env_steps
     );
-    s += "- Open-loop proxy and fidelity: `tvcache sweep` on the bundled fixture episodes at the same query period (docs/method.md, \"Success proxy\").\n";
+    s += "- Open-loop proxy and fidelity: `tvcache sweep` on the bundled fixture episodes at the same query period (docs/method.md, \"Success proxy\"), with their 95 % bootstrap intervals over episodes.\n";
     s += "- Eff. retention, GFLOPs: per query, as the server executed it. Infer: the server's step (routing and model); Wire: its msgpack decode + encode per request; Control: actions per second the policy side sustains, query period / client round trip (the simulator's time not included). Timings are of the run that wrote the table.\n";
     s
 }

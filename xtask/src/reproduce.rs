@@ -60,6 +60,11 @@ const VIZ_FLAGS: [&str; 8] = [
     "2",
 ];
 
+/// The retentions of the cost axis beside the paper's 50 / 25 / 12.5 %: from 75 % down to 3.125 %,
+/// so that every method's curve crosses the matched-cost levels it can reach (the caching
+/// methods compute no less than about 55 % of Vanilla's FLOPs even at the smallest ratios).
+const COST_RETENTIONS: &str = "0.75,0.375,0.1875,0.0625,0.03125";
+
 /// Regenerates `docs/results/` from a sweep of the bundled fixtures with the bundled model, or
 /// with `check` compares a fresh generation's deterministic files with it. The sweep's plots and
 /// `tvcache viz`'s pictures of the [`VIZ`] episodes go to `docs/results/figures/`.
@@ -77,6 +82,8 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
             "fixtures/episodes",
             "--model",
             "fixtures/model",
+            "--cost-retentions",
+            COST_RETENTIONS,
             "--out",
             &out,
         ]),
@@ -114,7 +121,12 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
             &policy,
         ]),
     )?;
-    for (name, text) in flops_tables(&results, &mut flops)? {
+    // The OpenVLA-OFT table is of the nominal retentions; the cost axis has its own table.
+    let nominal: Vec<Value> = results
+        .into_iter()
+        .filter(|r| !r["cost_axis"].as_bool().unwrap_or(false))
+        .collect();
+    for (name, text) in flops_tables(&nominal, &mut flops)? {
         let path = tables.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
     }

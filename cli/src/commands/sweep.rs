@@ -39,6 +39,10 @@ pub struct SweepArgs {
     /// Retention ratios in (0, 1], comma-separated (the paper's Table I grid by default).
     #[arg(long, value_delimiter = ',', default_values_t = [0.5, 0.25, 0.125])]
     pub retentions: Vec<f64>,
+    /// Further retention ratios for the cost axis only, comma-separated: their cells are drawn in
+    /// the Pareto plots and the matched-cost table, not in the nominal-retention tables.
+    #[arg(long, value_delimiter = ',')]
+    pub cost_retentions: Vec<f64>,
     /// Output directory: results.jsonl, cells/, tables/.
     #[arg(long, default_value = "sweep")]
     pub out: PathBuf,
@@ -100,7 +104,16 @@ pub fn grid(methods: &[String], retentions: &[f64]) -> Result<Vec<Cell>> {
 
 /// Runs the subcommand.
 pub fn run(args: &SweepArgs) -> Result<()> {
-    let cells = grid(&args.methods, &args.retentions)?;
+    let all_retentions: Vec<f64> = args
+        .retentions
+        .iter()
+        .chain(&args.cost_retentions)
+        .copied()
+        .collect();
+    let cells = grid(&args.methods, &all_retentions)?;
+    // A cell is on the cost axis only when its retention is not one of the table retentions.
+    let cost_axis =
+        |c: &Cell| c.method != Method::Vanilla && !args.retentions.contains(&c.retention.get());
     let shard = args.shard.as_deref().map(parse_shard).transpose()?;
     let mine: Vec<Cell> = cells
         .iter()
@@ -179,6 +192,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
             config: session.config.clone(),
             reuse_per_layer: per_layer_share(&report.episodes, visual, |s| &s.reused_per_layer),
             drop_per_layer: per_layer_share(&report.episodes, visual, |s| &s.dropped_per_layer),
+            cost_axis: cost_axis(cell),
             summary: report.summary,
         };
         results::append(&path, &result)?;
@@ -198,6 +212,11 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     bar.finish_and_clear();
 
     let mut all = results::read(&path)?.entries;
+    // This sweep's flags say which cells are the tables' (a cell resumed from an earlier run
+    // with other --cost-retentions follows them too).
+    for e in &mut all {
+        e.result.cost_axis = cost_axis(&e.cell);
+    }
     let in_order = all
         .windows(2)
         .all(|w| w[0].cell.grid_order(&w[1].cell).is_lt());

@@ -1,6 +1,7 @@
 //! The sweep's plots, written next to its tables into `OUT/plots/`, SVG and PNG each: success
-//! proxy and fidelity against retention per method, latency against FLOPs per method, and the
-//! routing overhead by component per method. Vanilla, one cell at 100 %, is a horizontal line
+//! proxy and fidelity against retention per method, latency against FLOPs per method, fidelity
+//! and success proxy against executed cost (exact GFLOPs, and fidelity against latency) with
+//! the Pareto front over all cells, and the routing overhead by component per method. Vanilla, one cell at 100 %, is a horizontal line
 //! at its value, so that the legend in the corner never hides it.
 //!
 //! Like the tables they are drawn from `results.jsonl` alone, so a sweep, a resumed sweep and a
@@ -138,6 +139,71 @@ fn build(entries: &[Entry]) -> Result<Vec<(&'static str, Chart)>> {
             )?,
         ),
     ];
+    // The cost axis: every cell at its executed cost, each method a curve in order of cost, and
+    // the Pareto front over all cells (no other cell is better at no more cost).
+    let base = entries
+        .iter()
+        .find(|e| e.cell.method == Method::Vanilla)
+        .map(|e| e.result.summary.overall.gflops)
+        .filter(|g| *g > 0.0);
+    if let Some(base) = base {
+        let cost = |e: &Entry| 100.0 * e.result.summary.overall.gflops / base;
+        let latency = |e: &Entry| e.result.summary.timing.latency_ms[0];
+        let fidelity = |e: &Entry| e.result.summary.overall.fidelity;
+        let success = |e: &Entry| e.result.summary.overall.success_proxy;
+        let pareto = |x: &dyn Fn(&Entry) -> f64, y: &dyn Fn(&Entry) -> f64| -> Vec<Series> {
+            let mut series: Vec<Series> = methods
+                .iter()
+                .map(|&m| {
+                    let mut points: Vec<(f64, f64)> =
+                        cells(m).into_iter().map(|e| (x(e), y(e))).collect();
+                    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    Series {
+                        name: m.to_string(),
+                        points,
+                    }
+                })
+                .collect();
+            let all: Vec<(f64, f64)> = entries.iter().map(|e| (x(e), y(e))).collect();
+            series.push(Series {
+                name: "Pareto front (all cells)".into(),
+                points: pareto_front(&all),
+            });
+            series
+        };
+        charts.push((
+            "pareto_fidelity",
+            Chart::lines(
+                "Fidelity against executed cost, per method, with the Pareto front",
+                "exact GFLOPs per query (% of vanilla)",
+                "fidelity (%)",
+                &pareto(&cost, &fidelity),
+                &[],
+            )?,
+        ));
+        charts.push((
+            "pareto_success",
+            Chart::lines(
+                "Success proxy against executed cost, per method, with the Pareto front",
+                "exact GFLOPs per query (% of vanilla)",
+                "success proxy (%)",
+                &pareto(&cost, &success),
+                &[],
+            )?,
+        ));
+        charts.push((
+            "pareto_fidelity_latency_timing",
+            Chart::lines(
+                &format!(
+                    "Fidelity against measured latency (after {WARMUP_QUERIES} warm-up queries), with the Pareto front"
+                ),
+                "mean end-to-end latency (ms)",
+                "fidelity (%)",
+                &pareto(&latency, &fidelity),
+                &[],
+            )?,
+        ));
+    }
     let routed: Vec<Method> = methods
         .iter()
         .copied()
@@ -175,6 +241,25 @@ fn build(entries: &[Entry]) -> Result<Vec<(&'static str, Chart)>> {
     Ok(charts)
 }
 
+/// The points no other point dominates (at most its cost and strictly better, or cheaper and at
+/// least as good), in order of cost: the upper-left envelope of a value-against-cost plot.
+fn pareto_front(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let mut sorted: Vec<(f64, f64)> = points
+        .iter()
+        .copied()
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .collect();
+    // By cost, and at equal cost the better first, so that only it can enter the front.
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
+    let mut front: Vec<(f64, f64)> = Vec::new();
+    for p in sorted {
+        if front.last().is_none_or(|last| p.1 > last.1) {
+            front.push(p);
+        }
+    }
+    front
+}
+
 /// The mean of the finite values, NaN when there are none (a cell with no measured query).
 fn finite_mean(values: impl Iterator<Item = f64>) -> f64 {
     let (sum, n) = values
@@ -193,6 +278,25 @@ mod tests {
             got == expected || (got.is_nan() && expected.is_nan()),
             "{values:?}: {got}, expected {expected}"
         );
+    }
+
+    #[test]
+    fn the_pareto_front_keeps_what_nothing_cheaper_beats() {
+        // (cost, value): (1, 5) and (3, 7) and (4, 9) are on the front; (2, 4) is beaten by the
+        // cheaper (1, 5), (3, 6) by (3, 7) at the same cost, (5, 9) by the cheaper (4, 9).
+        let points = [
+            (3.0, 6.0),
+            (1.0, 5.0),
+            (5.0, 9.0),
+            (2.0, 4.0),
+            (3.0, 7.0),
+            (4.0, 9.0),
+        ];
+        assert_eq!(
+            pareto_front(&points),
+            vec![(1.0, 5.0), (3.0, 7.0), (4.0, 9.0)]
+        );
+        assert_eq!(pareto_front(&[(f64::NAN, 1.0)]), vec![]);
     }
 
     #[test]

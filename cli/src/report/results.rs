@@ -70,6 +70,10 @@ pub struct CellResult {
     pub reuse_per_layer: Vec<f64>,
     /// Mean fraction of the visual tokens dropped at each layer, as executed.
     pub drop_per_layer: Vec<f64>,
+    /// A cell of the cost axis only (`tvcache sweep --cost-retentions`): drawn in the Pareto
+    /// plots and the matched-cost table, left out of the nominal-retention tables.
+    #[serde(default)]
+    pub cost_axis: bool,
     /// Per-task and overall figures, and timing.
     pub summary: Summary,
 }

@@ -26,16 +26,162 @@ pub fn write(dir: &Path, entries: &[Entry]) -> Result<Vec<PathBuf>> {
     Ok(written)
 }
 
-/// The four tables: `main`, `main_timing`, `ablation`, `routing_timing`.
+/// The tables: `main`, `main_timing`, `ablation`, `routing_timing` over the nominal-retention
+/// cells, and `matched_cost` over every cell (the cost axis included).
 pub fn build(entries: &[Entry]) -> Vec<Table> {
-    let mut sorted: Vec<&Entry> = entries.iter().collect();
-    sorted.sort_by(|a, b| a.cell.grid_order(&b.cell));
+    let mut every: Vec<&Entry> = entries.iter().collect();
+    every.sort_by(|a, b| a.cell.grid_order(&b.cell));
+    let nominal: Vec<&Entry> = every
+        .iter()
+        .copied()
+        .filter(|e| !e.result.cost_axis)
+        .collect();
     vec![
-        main(&sorted),
-        main_timing(&sorted),
-        ablation(&sorted),
-        routing_timing(&sorted),
+        main(&nominal),
+        main_timing(&nominal),
+        ablation(&nominal),
+        routing_timing(&nominal),
+        matched_cost(&every),
     ]
+}
+
+/// Cost levels of the matched-cost table, as shares of Vanilla's exact GFLOPs (our choice: the
+/// range the caching methods reach on the fixtures begins near 0.55, the pruning methods go far
+/// below; three levels across it).
+pub const COST_LEVELS: [f64; 3] = [0.8, 0.6, 0.4];
+
+/// One method's figure at one cost, interpolated between its two cells that bracket it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AtCost {
+    /// The interpolated value.
+    pub value: f64,
+    /// The interpolated interval bounds.
+    pub ci: [f64; 2],
+    /// The nominal retentions of the two cells (equal when a cell sits at the cost).
+    pub between: (f64, f64),
+}
+
+/// `f` of `cells` at `gflops`, linear in exact GFLOPs between the two cells of consecutive cost
+/// that bracket it (their intervals the same way, an approximation); `None` when no two cells
+/// bracket it (no extrapolation).
+pub fn at_cost(
+    cells: &[&Entry],
+    gflops: f64,
+    f: fn(&TaskSummary) -> (f64, [f64; 2]),
+) -> Option<AtCost> {
+    let mut points: Vec<(f64, f64, [f64; 2], f64)> = cells
+        .iter()
+        .map(|e| {
+            let o = &e.result.summary.overall;
+            let (v, ci) = f(o);
+            (o.gflops, v, ci, e.cell.retention.get())
+        })
+        .filter(|p| p.0.is_finite())
+        .collect();
+    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+    points.windows(2).find_map(|w| {
+        let (a, b) = (w[0], w[1]);
+        if !(a.0 <= gflops && gflops <= b.0) {
+            return None;
+        }
+        let t = if b.0 > a.0 {
+            (gflops - a.0) / (b.0 - a.0)
+        } else {
+            0.0
+        };
+        let lerp = |x: f64, y: f64| x + t * (y - x);
+        Some(AtCost {
+            value: lerp(a.1, b.1),
+            ci: [lerp(a.2[0], b.2[0]), lerp(a.2[1], b.2[1])],
+            between: (a.3, b.3),
+        })
+    })
+}
+
+/// Every method at matched cost: fidelity and success proxy interpolated at each of
+/// [`COST_LEVELS`] of Vanilla's exact GFLOPs, the best of each level marked.
+fn matched_cost(entries: &[&Entry]) -> Table {
+    let columns = [
+        "Cost (% of vanilla GFLOPs)",
+        "Method",
+        "GFLOPs",
+        "Fidelity (%)",
+        "Success proxy (%)",
+        "Between (r)",
+    ]
+    .map(String::from)
+    .to_vec();
+    let base = vanilla(entries).map(|v| v.result.summary.overall.gflops);
+    let methods: Vec<Method> = Method::ALL
+        .into_iter()
+        .filter(|&m| m != Method::Vanilla && entries.iter().any(|e| e.cell.method == m))
+        .collect();
+    let mut rows = Vec::new();
+    for level in COST_LEVELS {
+        let Some(base) = base else { break };
+        let target = level * base;
+        let found: Vec<(Method, Option<AtCost>, Option<AtCost>)> = methods
+            .iter()
+            .map(|&m| {
+                let cells: Vec<&Entry> = entries
+                    .iter()
+                    .copied()
+                    .filter(|e| e.cell.method == m)
+                    .collect();
+                (
+                    m,
+                    at_cost(&cells, target, |t| (t.fidelity, t.fidelity_ci)),
+                    at_cost(&cells, target, |t| (t.success_proxy, t.success_proxy_ci)),
+                )
+            })
+            .collect();
+        let best = |pick: fn(&(Method, Option<AtCost>, Option<AtCost>)) -> Option<AtCost>| {
+            found
+                .iter()
+                .filter_map(|r| pick(r).map(|a| (r.0, a.value)))
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(m, _)| m)
+        };
+        let (best_fidelity, best_success) = (best(|r| r.1), best(|r| r.2));
+        for (m, fidelity, success) in &found {
+            let cell = |a: &Option<AtCost>, best: Option<Method>| {
+                a.map_or_else(String::new, |a| {
+                    let mark = if best == Some(*m) { " (best)" } else { "" };
+                    format!("{}{mark}", with_ci(a.value, a.ci, 2))
+                })
+            };
+            let between = fidelity.map_or_else(String::new, |a| {
+                if a.between.0 == a.between.1 {
+                    percent(a.between.0)
+                } else {
+                    format!("{}–{} %", percent(a.between.0), percent(a.between.1))
+                }
+            });
+            rows.push(vec![
+                percent(level),
+                m.to_string(),
+                num(target, 4),
+                cell(fidelity, best_fidelity),
+                cell(success, best_success),
+                between,
+            ]);
+        }
+    }
+    let mut notes = vec![
+        "Each method's fidelity and success proxy at the same executed cost: a share of Vanilla's exact GFLOPs per query, interpolated linearly in GFLOPs between the method's two cells that bracket it (their nominal retentions in Between; intervals interpolated the same way, an approximation). No value: the method's cells do not reach that cost on this dataset (nothing is extrapolated).".to_owned(),
+        "(best): the highest interpolated value at that cost; whether it is distinguishable from the next needs their intervals (docs/method.md, \"Reading the tables\").".to_owned(),
+    ];
+    notes.extend(config_note(entries));
+    Table {
+        name: "matched_cost",
+        title:
+            "Fidelity and success proxy of every method at matched executed cost (deterministic)"
+                .into(),
+        columns,
+        text_columns: 2,
+        rows,
+        notes,
+    }
 }
 
 /// `x` with `decimals` decimals, or no value when it is not a number.
@@ -492,6 +638,7 @@ mod tests {
                 gripper_dim: None,
             },
             reuse_per_layer: vec![],
+            cost_axis: false,
             drop_per_layer: vec![],
             summary: Summary {
                 tasks: vec![figures("reach")],
@@ -520,6 +667,30 @@ mod tests {
     fn column<'a>(t: &'a Table, row: usize, name: &str) -> &'a str {
         let i = t.columns.iter().position(|c| c == name).expect("column");
         &t.rows[row][i]
+    }
+
+    #[test]
+    fn matched_cost_interpolates_between_bracketing_cells_and_never_extrapolates() {
+        let entries = [
+            entry(Method::Vanilla, 1.0, 50.0, 100.0, 2.0, 80.0),
+            entry(Method::TvCache, 0.5, 40.0, 80.0, 1.8, 50.0),
+            entry(Method::TvCache, 0.25, 30.0, 60.0, 1.4, 40.0),
+            entry(Method::FastV, 0.5, 20.0, 50.0, 1.0, 30.0),
+            entry(Method::FastV, 0.25, 10.0, 30.0, 0.6, 20.0),
+        ];
+        let refs: Vec<&Entry> = entries[1..3].iter().collect();
+        // 1.6 GFLOPs (80 % of Vanilla's 2.0) lies halfway between TVCache's 1.4 and 1.8.
+        let a = at_cost(&refs, 1.6, |t| (t.fidelity, t.fidelity_ci)).expect("bracketed");
+        assert_eq!((a.value, a.between), (70.0, (0.25, 0.5)));
+        assert_eq!(at_cost(&refs, 1.2, |t| (t.fidelity, t.fidelity_ci)), None);
+        let t = &build(&entries)[4];
+        assert_eq!(t.name, "matched_cost");
+        // 80 %: only TVCache reaches 1.6 GFLOPs; 40 % (0.8): only FastV, halfway: 40 % fidelity.
+        check(column(t, 0, "Fidelity (%)").into(), "70.00 (best)");
+        check(column(t, 1, "Fidelity (%)").into(), "");
+        check(column(t, 4, "Method").into(), "tvcache");
+        check(column(t, 5, "Fidelity (%)").into(), "40.00 (best)");
+        check(column(t, 5, "Between (r)").into(), "25–50 %");
     }
 
     #[test]

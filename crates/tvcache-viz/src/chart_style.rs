@@ -11,8 +11,9 @@ pub const CHART_WIDTH: u32 = 800;
 pub const CHART_HEIGHT: u32 = 500;
 
 /// Okabe–Ito colours for series, components and bars, in the order they are handed out: readable
-/// by colour-blind viewers, and the pale yellow last because it is faint on white.
-pub(crate) const PALETTE: [RGBColor; 8] = [
+/// by colour-blind viewers, and the pale yellow last of them because it is faint on white; then a
+/// mid grey, which a ninth series (the sweep's Pareto front after eight methods) gets.
+pub(crate) const PALETTE: [RGBColor; 9] = [
     RGBColor(0x00, 0x72, 0xB2),
     RGBColor(0xD5, 0x5E, 0x00),
     RGBColor(0x00, 0x9E, 0x73),
@@ -21,6 +22,7 @@ pub(crate) const PALETTE: [RGBColor; 8] = [
     RGBColor(0x56, 0xB4, 0xE9),
     RGBColor(0x00, 0x00, 0x00),
     RGBColor(0xF0, 0xE4, 0x42),
+    RGBColor(0x88, 0x88, 0x88),
 ];
 
 /// Caption size in pixels.
