@@ -98,6 +98,9 @@ pub fn at_cost(
     })
 }
 
+/// A method with its fidelity and success proxy at one cost.
+type MethodAtCost = (Method, Option<AtCost>, Option<AtCost>);
+
 /// Every method at matched cost: fidelity and success proxy interpolated at each of
 /// [`COST_LEVELS`] of Vanilla's exact GFLOPs, the best of each level marked.
 fn matched_cost(entries: &[&Entry]) -> Table {
@@ -120,7 +123,7 @@ fn matched_cost(entries: &[&Entry]) -> Table {
     for level in COST_LEVELS {
         let Some(base) = base else { break };
         let target = level * base;
-        let found: Vec<(Method, Option<AtCost>, Option<AtCost>)> = methods
+        let found: Vec<MethodAtCost> = methods
             .iter()
             .map(|&m| {
                 let cells: Vec<&Entry> = entries
@@ -135,7 +138,7 @@ fn matched_cost(entries: &[&Entry]) -> Table {
                 )
             })
             .collect();
-        let best = |pick: fn(&(Method, Option<AtCost>, Option<AtCost>)) -> Option<AtCost>| {
+        let best = |pick: fn(&MethodAtCost) -> Option<AtCost>| {
             found
                 .iter()
                 .filter_map(|r| pick(r).map(|a| (r.0, a.value)))
