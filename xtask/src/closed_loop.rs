@@ -561,24 +561,37 @@ fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
             s += &format!(" {tk}/{tn} |");
         }
         let hz = args.query_every as f64 * 1e3 / r.wall_ms;
+        let shown = |x: f64, decimals: usize| {
+            if x.is_finite() {
+                format!("{x:.decimals$}")
+            } else {
+                "–".to_owned()
+            }
+        };
         s += &format!(
-            " {} | {} | {} | {:.4} | {:.4} | {:.1} | {:.2} | {:.0} |\n",
+            " {} | {} | {} | {} | {} | {} | {} | {} |\n",
             interval_text(k, n),
             with_ci(r.cell.proxy, r.cell.proxy_ci),
             with_ci(r.cell.fidelity, r.cell.fidelity_ci),
-            r.effective_retention,
-            r.gflops,
-            r.infer_ms,
-            r.wire_ms,
-            hz
+            shown(r.effective_retention, 4),
+            shown(r.gflops, 4),
+            shown(r.infer_ms, 1),
+            shown(r.wire_ms, 2),
+            shown(hz, 0)
         );
     }
-    let closed: Vec<f64> = rows.iter().map(Row::success).collect();
-    let proxy: Vec<f64> = rows.iter().map(|r| r.cell.proxy).collect();
-    let fidelity: Vec<f64> = rows.iter().map(|r| r.cell.fidelity).collect();
+    // The rank correlation over the cells that ran every episode: a cell still running (or
+    // never run) has no success rate to rank.
+    let done: Vec<&Row> = rows
+        .iter()
+        .filter(|r| r.tasks.iter().all(|&(_, n)| n >= args.episodes_per_task))
+        .collect();
+    let closed: Vec<f64> = done.iter().map(|r| r.success()).collect();
+    let proxy: Vec<f64> = done.iter().map(|r| r.cell.proxy).collect();
+    let fidelity: Vec<f64> = done.iter().map(|r| r.cell.fidelity).collect();
     let tau = |x: &[f64]| {
         kendall_tau_b(x, &closed).map_or_else(
-            || "undefined (a constant side)".to_owned(),
+            || "undefined (fewer than two cells, or a constant side)".to_owned(),
             |t| format!("{t:.3}"),
         )
     };
@@ -591,8 +604,8 @@ fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
         args.seed_start + args.episodes_per_task - 1
     );
     s += &format!(
-        "- Kendall τ_b across the {} cells between the open-loop proxy and closed-loop success: {}; between fidelity and closed-loop success: {}.\n",
-        rows.len(),
+        "- Kendall τ_b across the {} complete cells between the open-loop proxy and closed-loop success: {}; between fidelity and closed-loop success: {}.\n",
+        done.len(),
         tau(&proxy),
         tau(&fidelity)
     );
@@ -705,18 +718,22 @@ mod tests {
                 "shard-1-of-2",
                 cell("fastv", 0.5, 10.0) + &cell("vanilla", 1.0, 30.0),
             ),
-            ("shard-2-of-2", cell("tvcache", 0.5, 20.0)),
+            (
+                "shard-2-of-2",
+                cell("tvcache", 0.5, 20.0) + &cell("sparsevlm", 0.5, 5.0),
+            ),
         ] {
             std::fs::create_dir_all(work.join(shard).join("open_loop")).expect("dir");
             std::fs::write(work.join(shard).join("open_loop/results.jsonl"), text).expect("write");
         }
         std::fs::create_dir_all(work.join("cells")).expect("dir");
         std::fs::create_dir_all(&out).expect("dir");
-        // Successes per cell: vanilla 2 of 2 reach episodes, tvcache 1, fastv 0; each file ends
-        // in a line cut short by a kill, which does not count.
-        let episode = |ok: bool| {
+        // Successes per cell, the same in every task: vanilla 2 of 2 episodes, tvcache 1, fastv
+        // 0; each file ends in a line cut short by a kill, which does not count. A fourth cell
+        // has reach only: incomplete, so it is left out of the rank correlation.
+        let episode = |task: &str, ok: bool| {
             format!(
-                "{{\"task\":\"reach-v3\",\"success\":{ok},\"queries\":2,\"infer_ms_mean\":10.0,\"wire_ms_mean\":0.5,\"wall_ms_mean\":12.0,\"flops_mean\":1e9,\"effective_retention_mean\":1.0}}\n"
+                "{{\"task\":\"{task}\",\"success\":{ok},\"queries\":2,\"infer_ms_mean\":10.0,\"wire_ms_mean\":0.5,\"wall_ms_mean\":12.0,\"flops_mean\":1e9,\"effective_retention_mean\":1.0}}\n"
             )
         };
         for (file, oks) in [
@@ -724,9 +741,14 @@ mod tests {
             ("tvcache_r0.5.jsonl", [true, false]),
             ("fastv_r0.5.jsonl", [false, false]),
         ] {
-            let text: String = oks.iter().map(|&ok| episode(ok)).collect();
+            let text: String = TASKS
+                .iter()
+                .flat_map(|t| oks.iter().map(|&ok| episode(t, ok)))
+                .collect();
             std::fs::write(work.join("cells").join(file), text + "{\"task\":").expect("write");
         }
+        let reach_only = episode("reach-v3", true) + &episode("reach-v3", true);
+        std::fs::write(work.join("cells").join("sparsevlm_r0.5.jsonl"), reach_only).expect("write");
         let args =
             ClosedLoopArgs::parse(Path::new("/r"), &["--episodes-per-task", "2"]).expect("args");
         report(&work, &out, &args).expect("report");
@@ -735,18 +757,21 @@ mod tests {
             .lines()
             .filter(|l| l.starts_with("| 100 ") || l.starts_with("| 50 "))
             .collect();
-        assert_eq!(rows.len(), 3, "{md}");
+        assert_eq!(rows.len(), 4, "{md}");
         let expected = [
-            "| 100 | vanilla | 0/0 | 0/0 | 0/0 | 0/0 | 0/0 | 2/2 | 100.0 [34.2, 100.0] | 30.00 |",
-            "| 50 | tvcache | 0/0 | 0/0 | 0/0 | 0/0 | 0/0 | 1/2 | 50.0 [9.5, 90.5] | 20.00 |",
-            "| 50 | fastv | 0/0 | 0/0 | 0/0 | 0/0 | 0/0 | 0/2 | 0.0 [0.0, 65.8] | 10.00 |",
+            "| 100 | vanilla | 2/2 | 2/2 | 2/2 | 2/2 | 2/2 | 2/2 | 100.0 [75.8, 100.0] | 30.00 |",
+            "| 50 | tvcache | 1/2 | 1/2 | 1/2 | 1/2 | 1/2 | 1/2 | 50.0 [25.4, 74.6] | 20.00 |",
+            "| 50 | fastv | 0/2 | 0/2 | 0/2 | 0/2 | 0/2 | 0/2 | 0.0 [0.0, 24.2] | 10.00 |",
+            "| 50 | sparsevlm | 0/0 | 0/0 | 0/0 | 0/0 | 0/0 | 2/2 | 100.0 [34.2, 100.0] | 5.00 |",
         ];
         for (row, want) in rows.iter().zip(expected) {
             assert!(row.starts_with(want), "{row}");
         }
-        // Proxy 30 > 20 > 10 and success 100 > 50 > 0: the same order.
+        // Over the three complete cells, proxy 30 > 20 > 10 and success 100 > 50 > 0: the same
+        // order (the incomplete sparsevlm cell, proxy 5 and success 100, would break it).
+        assert!(md.contains("across the 3 complete cells"), "{md}");
         assert!(md.contains("and closed-loop success: 1.000;"), "{md}");
-        assert!(md.contains("Cells complete: 0 of 3"), "{md}");
+        assert!(md.contains("Cells complete: 3 of 4"), "{md}");
         let csv = std::fs::read_to_string(out.join("closed_loop.csv")).expect("csv");
         assert!(csv.starts_with("# generated by `cargo xtask closed-loop`"));
         let _ = std::fs::remove_dir_all(&dir);
