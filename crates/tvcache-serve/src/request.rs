@@ -374,6 +374,45 @@ mod tests {
     }
 
     #[test]
+    fn a_second_camera_is_read_under_either_name() {
+        let two = Expect {
+            cameras: 2,
+            proprio: 0,
+            ..expect()
+        };
+        let image = |w: &mut Writer, key: &str, fill: u8| {
+            w.str(key).map(4);
+            w.bin(b"__ndarray__").bool(true);
+            w.bin(b"data").bin(&[fill; 12]);
+            w.bin(b"dtype").str("|u1");
+            w.bin(b"shape").array(3).uint(2).uint(2).uint(3);
+        };
+        for second in ["observation/image_1", "observation/wrist_image"] {
+            let mut w = Writer::default();
+            w.map(3);
+            image(&mut w, "observation/image", 1);
+            image(&mut w, second, 2);
+            w.str("prompt").str("x");
+            let value = decode(&w.buf, Limits::WIRE).expect("valid msgpack");
+            let Ok(Request::Observe(obs)) = parse(&value, &two) else {
+                panic!("{second}: not read");
+            };
+            assert_eq!(obs.images, vec![&[1u8; 12][..], &[2u8; 12][..]]);
+            // The model takes no state: none is needed.
+            assert_eq!(obs.state, None);
+        }
+        let mut w = Writer::default();
+        w.map(2);
+        image(&mut w, "observation/image", 1);
+        w.str("prompt").str("x");
+        let value = decode(&w.buf, Limits::WIRE).expect("valid msgpack");
+        assert_eq!(
+            parse(&value, &two).map_err(|e| e.0),
+            Err("missing key \"observation/image_1\": expected the camera image, uint8 [2, 2, 3] (keys sent: observation/image, prompt)".to_owned())
+        );
+    }
+
+    #[test]
     fn reads_the_control_message() {
         let mut w = Writer::default();
         w.map(1).str("__ctrl__").str("episode_start");
