@@ -58,15 +58,14 @@ pub fn sum_and_x_ln_x(row: &[f32]) -> (f32, f32) {
     (s, h)
 }
 
-/// [`sum_and_x_ln_x`] and, from the same pass, whether every value lies in `[0, f32::MAX]`
-/// (no NaN, no ±∞, nothing negative): a caller that must validate the row reads it once.
+/// [`sum_and_x_ln_x`] and, from the same pass, whether the row may be valid: `false` whenever a
+/// value is NaN, infinite or negative (and when the sum of finite values overflows), so a caller
+/// that must validate the row reads it once and checks it exactly only when this is `false`.
 #[inline(always)]
 pub fn checked_sums(row: &[f32]) -> (f32, f32, bool) {
-    // NaN and ±∞ fall outside the range; −0 is inside.
-    let valid = |x: f32| (0.0..=f32::MAX).contains(&x);
     let mut sum = [0.0f32; LANES];
     let mut xlx = [0.0f32; LANES];
-    let mut ok = [true; LANES];
+    let mut low = [0.0f32; LANES];
     let chunks = row.chunks_exact(LANES);
     let tail = chunks.remainder();
     for chunk in chunks {
@@ -74,18 +73,21 @@ pub fn checked_sums(row: &[f32]) -> (f32, f32, bool) {
             let x = chunk[i];
             sum[i] += x;
             xlx[i] += x_ln_x(x);
-            ok[i] &= valid(x);
+            low[i] = low[i].min(x);
         }
     }
     let mut s: f32 = sum.iter().sum();
     let mut h: f32 = xlx.iter().sum();
-    let mut all = ok.iter().all(|&b| b);
+    let mut least = low.iter().fold(0.0f32, |a, &b| a.min(b));
     for &x in tail {
         s += x;
         h += x_ln_x(x);
-        all &= valid(x);
+        least = least.min(x);
     }
-    (s, h, all)
+    // A NaN or an infinity makes the sum NaN or infinite, a negative value the minimum negative
+    // (`min` skips NaN, the sum does not). A sum that overflows on finite values is reported too:
+    // the caller's exact check then finds nothing wrong.
+    (s, h, s.is_finite() && least >= 0.0)
 }
 
 /// `Σ_j x_j ln x_j` alone.
@@ -112,8 +114,9 @@ pub fn normalized_entropy(row: &[f32]) -> f32 {
     entropy_from_sums(row.len(), sum_and_x_ln_x(row))
 }
 
-/// [`normalized_entropy`] and whether every value of the row lies in `[0, f32::MAX]`, in one
-/// pass ([`checked_sums`]); the entropy is meaningful only when the row is valid.
+/// [`normalized_entropy`] and whether the row may be valid, in one pass ([`checked_sums`]):
+/// `false` for any NaN, infinite or negative value; the entropy is meaningful only when the row
+/// is valid.
 #[inline(always)]
 pub fn checked_normalized_entropy(row: &[f32]) -> (f32, bool) {
     let (s, h, ok) = checked_sums(row);
