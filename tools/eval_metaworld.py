@@ -130,18 +130,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[argparse.ArgumentParser, 
                    help="seconds to keep retrying to connect to the server")
     a = p.parse_args(argv)
 
-    tasks: list[str] = []
-    for item in a.tasks:
-        for name in filter(None, item.split(",")):
-            for n in rec.MT10 if name == "MT10" else [name]:
-                if n not in rec.INSTRUCTIONS:
-                    p.error(f"--tasks: {n!r} is not an MT10 task; "
-                            f"choose from {', '.join(rec.MT10)}")
-                if n not in tasks:
-                    tasks.append(n)
-    if not tasks:
-        p.error("--tasks: no task given")
-    a.tasks = tasks
+    a.tasks = rec.task_list(a.tasks, p)
     if a.seed_start < FIRST_ALLOWED_SEED:
         p.error(f"--seed-start must be >= {FIRST_ALLOWED_SEED} (seeds below are this "
                 f"project's recorded training and replay episodes), got {a.seed_start}")

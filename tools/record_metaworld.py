@@ -141,6 +141,22 @@ def choose_gl_backend() -> str:
              "install libegl1 libgl1 libegl-mesa0 libgles2 libosmesa6")
 
 
+def task_list(items: list[str], p: argparse.ArgumentParser) -> list[str]:
+    """`--tasks` values (space- or comma-separated, `MT10` for all ten) as distinct task names."""
+    tasks: list[str] = []
+    for item in items:
+        for name in filter(None, item.split(",")):
+            names = MT10 if name == "MT10" else [name]
+            for n in names:
+                if n not in INSTRUCTIONS:
+                    p.error(f"--tasks: {n!r} is not an MT10 task; choose from {', '.join(MT10)}")
+                if n not in tasks:
+                    tasks.append(n)
+    if not tasks:
+        p.error("--tasks: no task given")
+    return tasks
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description="Record Meta-World MT10 scripted-expert episodes as tvcache episodes.",
@@ -164,18 +180,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", required=True, type=Path, help="dataset directory to write")
     a = p.parse_args(argv)
 
-    tasks: list[str] = []
-    for item in a.tasks:
-        for name in filter(None, item.split(",")):
-            names = MT10 if name == "MT10" else [name]
-            for n in names:
-                if n not in INSTRUCTIONS:
-                    p.error(f"--tasks: {n!r} is not an MT10 task; choose from {', '.join(MT10)}")
-                if n not in tasks:
-                    tasks.append(n)
-    if not tasks:
-        p.error("--tasks: no task given")
-    a.tasks = tasks
+    a.tasks = task_list(a.tasks, p)
     if a.seed_start < FIRST_ALLOWED_SEED:
         p.error(f"--seed-start must be >= {FIRST_ALLOWED_SEED} (this project records "
                 f"with seeds from 100 up), got {a.seed_start}")

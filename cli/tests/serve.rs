@@ -12,12 +12,11 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use serde_json::Value as Json;
 use tungstenite::{Message, WebSocket};
 use tvcache_episodes::Episode;
 use tvcache_serve::msgpack::{Limits, Value, decode};
 
-use common::{root, scratch, stderr, tvcache};
+use common::{reach_report_with, root};
 
 /// A running server, killed when dropped.
 struct Server {
@@ -184,23 +183,9 @@ fn reach_episode() -> Episode {
 
 /// The chunks `tvcache run --json` predicted for `ep_100` of reach, one per query.
 fn run_chunks(method: &str, retention: &str, every: usize) -> Vec<Vec<Vec<f32>>> {
-    let json = scratch(&format!("serve-run-{method}")).join("report.json");
     let every = every.to_string();
-    let o = tvcache(&[
-        "run",
-        "--episodes",
-        "fixtures/episodes/reach",
-        "--method",
-        method,
-        "--retention",
-        retention,
-        "--query-every",
-        &every,
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let report: Json = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let name = format!("serve-run-{method}");
+    let report = reach_report_with(method, retention, &name, &["--query-every", &every]);
     let ep = report["episodes"]
         .as_array()
         .unwrap()

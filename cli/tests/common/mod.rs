@@ -41,8 +41,13 @@ pub fn stderr(o: &Output) -> String {
 /// Runs `tvcache run --method M --retention R` on the bundled reach episodes and returns the
 /// JSON report; `name` keeps concurrent tests' scratch directories apart.
 pub fn reach_report(method: &str, retention: &str, name: &str) -> Value {
+    reach_report_with(method, retention, name, &[])
+}
+
+/// [`reach_report`] with more flags of `run`.
+pub fn reach_report_with(method: &str, retention: &str, name: &str, extra: &[&str]) -> Value {
     let json = scratch(name).join("report.json");
-    let o = tvcache(&[
+    let mut args = vec![
         "run",
         "--episodes",
         "fixtures/episodes/reach",
@@ -52,7 +57,9 @@ pub fn reach_report(method: &str, retention: &str, name: &str) -> Value {
         retention,
         "--json",
         json.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = tvcache(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
 }
