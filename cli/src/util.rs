@@ -1,5 +1,6 @@
 //! Small helpers the commands share.
 
 pub mod files;
+pub mod flags;
 pub mod model_shape;
 pub mod progress;

@@ -4,13 +4,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use tvcache_methods::Method;
-use tvcache_types::Retention;
 
 use crate::replay::{EpisodeRecord, ReplayArgs, Session};
 use crate::report::run_report::{Report, RunConfig};
 use crate::report::summary::{TaskSummary, WARMUP_QUERIES};
 use crate::util::files::write_json;
+use crate::util::flags::method_and_retention;
 use crate::util::progress;
 
 /// Arguments of `run`.
@@ -33,12 +32,7 @@ pub struct RunArgs {
 
 /// Loads the model and the dataset, checks they fit each other, and replays every episode.
 pub fn execute(args: &RunArgs) -> Result<Report> {
-    let method: Method = args
-        .method
-        .parse()
-        .map_err(|e| anyhow::anyhow!("--method: {e}"))?;
-    let retention =
-        Retention::new(args.retention).map_err(|e| anyhow::anyhow!("--retention: {e}"))?;
+    let (method, retention) = method_and_retention(&args.method, args.retention)?;
     let session = Session::open(&args.replay)?;
     // Validate the router and the query period before the bar appears.
     session.replayer(method, retention)?;

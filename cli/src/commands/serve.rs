@@ -9,10 +9,10 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use tvcache_methods::{Method, RouterConfig};
-use tvcache_model::{Backend, Vla};
+use tvcache_methods::RouterConfig;
 use tvcache_serve::{ServeConfig, Server};
-use tvcache_types::Retention;
+
+use crate::util::flags::{load_model, method_and_retention};
 
 /// Arguments of `serve`.
 #[derive(Debug, Args)]
@@ -52,12 +52,7 @@ pub struct ServeArgs {
 
 /// Runs the server until SIGINT or SIGTERM (a second one ends the process at once).
 pub fn run(args: &ServeArgs) -> Result<()> {
-    let method: Method = args
-        .method
-        .parse()
-        .map_err(|e| anyhow::anyhow!("--method: {e}"))?;
-    let retention =
-        Retention::new(args.retention).map_err(|e| anyhow::anyhow!("--retention: {e}"))?;
+    let (method, retention) = method_and_retention(&args.method, args.retention)?;
     if args.max_sessions == 0 {
         bail!("--max-sessions: must be at least 1");
     }
@@ -74,13 +69,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
                 args.max_message_mib
             )
         })?;
-    let device = Backend::default().device();
-    let model = Vla::load(&args.model, &device).with_context(|| {
-        format!(
-            "loading the model from {} (pass --model DIR)",
-            args.model.display()
-        )
-    })?;
+    let model = load_model(&args.model)?;
     let config = ServeConfig {
         model: Arc::new(model),
         model_name: args.model.display().to_string(),

@@ -9,12 +9,13 @@ use clap::Args;
 use serde::{Deserialize, Serialize};
 use tvcache_episodes::Dataset;
 use tvcache_methods::Method;
-use tvcache_model::{Backend, Vla};
+use tvcache_model::Vla;
 use tvcache_types::Retention;
 
 use crate::replay::proxy::{MatchRule, action_ranges, floored_ranges};
 use crate::replay::{Chunk, EpisodeRecord, Replayer};
 use crate::report::summary::{Summary, stratify, summarize, timing};
+use crate::util::flags::load_model;
 
 /// The flags that say what is replayed and how it is judged (shared by `run` and `sweep`).
 #[derive(Debug, Args, Clone)]
@@ -74,13 +75,7 @@ impl Session {
         if !(args.tolerance.is_finite() && args.tolerance > 0.0) {
             bail!("--tolerance: {} is not a positive number", args.tolerance);
         }
-        let device = Backend::default().device();
-        let model = Vla::load(&args.model, &device).with_context(|| {
-            format!(
-                "loading the model from {} (pass --model DIR)",
-                args.model.display()
-            )
-        })?;
+        let model = load_model(&args.model)?;
         let dataset = Dataset::open(&args.episodes)?;
         check_fits(&model, &dataset)?;
         let cfg = model.config();

@@ -226,6 +226,24 @@ pub const PRESETS: &[Preset] = &[OPENVLA_OFT];
 mod tests {
     use super::*;
 
+    /// d = 4, m = 6, 2 query heads of 2 and one K/V head (so the exact count and the formulas
+    /// differ), `layers` layers.
+    fn tiny(layers: usize) -> LlamaConfig {
+        LlamaConfig {
+            hidden: 4,
+            intermediate: 6,
+            layers,
+            heads: 2,
+            kv_heads: 1,
+            head_dim: 2,
+            rms_eps: 1e-6,
+            rope_theta: 1e4,
+            max_positions: 16,
+            attention_bias: false,
+            mlp_bias: false,
+        }
+    }
+
     #[test]
     fn convention_by_hand() {
         // n = 2, d = 3, m = 5: 4·2·9 + 2·4·3 + 3·2·3·5 = 72 + 24 + 90.
@@ -245,19 +263,7 @@ mod tests {
     fn the_three_counts_of_one_small_schedule_by_hand() {
         // d = 4, m = 6, 2 heads of 2, K/V 1 head (so exact and the formulas differ), 2 layers,
         // 5 tokens; layer 1 reuses 2 of them (3 queries against 5 keys).
-        let cfg = LlamaConfig {
-            hidden: 4,
-            intermediate: 6,
-            layers: 2,
-            heads: 2,
-            kv_heads: 1,
-            head_dim: 2,
-            rms_eps: 1e-6,
-            rope_theta: 1e4,
-            max_positions: 16,
-            attention_bias: false,
-            mlp_bias: false,
-        };
+        let cfg = tiny(2);
         let c = schedule_flops(&cfg, 5, &[0, 2], &[0, 0]);
         // Exact, layer 0 (5 × 5): q 2·5·4·4 = 160, k+v 2·(2·5·4·2) = 160, o 160,
         // attention 2·(2·2·5·2·5) = 400, MLP 3·(2·5·4·6) = 720: 1600. Layer 1 (3 × 5): 96 + 96 +
@@ -280,19 +286,7 @@ mod tests {
 
     #[test]
     fn exact_layer_by_hand() {
-        let cfg = LlamaConfig {
-            hidden: 4,
-            intermediate: 6,
-            layers: 1,
-            heads: 2,
-            kv_heads: 1,
-            head_dim: 2,
-            rms_eps: 1e-6,
-            rope_theta: 1e4,
-            max_positions: 16,
-            attention_bias: false,
-            mlp_bias: false,
-        };
+        let cfg = tiny(1);
         // n_q = 3, n_k = 5: q 2·3·4·4 = 96, k+v 2·(2·3·4·2) = 96, o 96,
         // attention 2·(2·2·3·2·5) = 240, MLP 3·(2·3·4·6) = 432.
         assert_eq!(exact_layer_flops(&cfg, 3, 5), 96 + 96 + 96 + 240 + 432);
