@@ -52,6 +52,9 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    // This thread works in rayon's pool, so the forward's parallel regions are joins rather
+    // than hand-offs to a pool thread (`tvcache_model::join_thread_pool`).
+    tvcache_model::join_thread_pool();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {

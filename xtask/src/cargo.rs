@@ -13,7 +13,13 @@ fn command(root: &Path, args: &[&str]) -> Command {
 
 /// Runs `cargo ARGS` with the terminal's output; fails when it fails.
 pub fn cargo(root: &Path, args: &[&str]) -> Result<()> {
+    cargo_with_env(root, args, &[])
+}
+
+/// [`cargo`] with environment variables `env` set for it and what it runs.
+pub fn cargo_with_env(root: &Path, args: &[&str], env: &[(&str, &str)]) -> Result<()> {
     let status = command(root, args)
+        .envs(env.iter().copied())
         .status()
         .with_context(|| format!("running cargo {}", args.join(" ")))?;
     if !status.success() {

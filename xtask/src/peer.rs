@@ -14,10 +14,13 @@ use std::process::Command;
 use anyhow::{Context, Result, bail};
 use serde_json::Value;
 
-use crate::cargo;
+use crate::cargo::cargo_with_env;
 
 /// Runs of each side, alternating.
 const ROUNDS: usize = 2;
+
+/// The burn side's allocator setting (README.md, "Benchmarks").
+const PURGE_DELAY: (&str, &str) = ("MIMALLOC_PURGE_DELAY", "-1");
 
 /// The interpreter of the PyTorch environment: `$PEER_PYTHON`, else `python3`.
 fn python() -> String {
@@ -48,7 +51,9 @@ pub fn bench_peer(root: &Path) -> Result<()> {
     for round in 0..ROUNDS {
         let dir = scratch.join(format!("run{round}"));
         let dir_text = dir.to_string_lossy().into_owned();
-        cargo(
+        // The allocator setting README.md gives for training (`tvcache train`): mimalloc keeps
+        // the memory a step frees for the next instead of returning it to the kernel.
+        cargo_with_env(
             root,
             &[
                 "bench",
@@ -60,6 +65,7 @@ pub fn bench_peer(root: &Path) -> Result<()> {
                 "--peer",
                 &dir_text,
             ],
+            &[(PURGE_DELAY.0, PURGE_DELAY.1)],
         )?;
         let status = Command::new(&python)
             .arg(root.join("tools/peer_bench.py"))
@@ -122,12 +128,15 @@ fn report(runs: &[PathBuf], versions: &str) -> Result<String> {
          transformers {}. `peer` is a plain-torch LLaMA forward that skips the reused \
          tokens exactly as burn does (scaled_dot_product_attention); `LlamaModel` is \
          transformers' on the full sequence. The largest absolute difference of each peer's \
-         hidden states to burn's shows it did the same computation.\n\n",
+         hidden states to burn's shows it did the same computation. The burn side runs with \
+         `{}={}`, the allocator setting README.md gives for training.\n\n",
         runs.len(),
         cpu_model(),
         std::thread::available_parallelism().map_or(0, |n| n.get()),
         versions.split(' ').next().unwrap_or("?"),
         versions.split(' ').nth(1).unwrap_or("?"),
+        PURGE_DELAY.0,
+        PURGE_DELAY.1,
     );
     for config in ["bench", "bundled"] {
         let burn: Vec<Value> = runs

@@ -14,6 +14,11 @@ pub struct StepRecord {
     pub model_ms: f64,
     /// Of `model_ms`, the time spent assembling the attention the method reads, ms.
     pub capture_ms: f64,
+    /// End-to-end latency (routing + model) of the full-token model on the same query, timed
+    /// right after the method's step: the paired Vanilla timing, ms (`None` where the
+    /// full-token model did not run).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vanilla_ms: Option<f64>,
     /// Routing latency by component, ms. A pruning baseline's decisions (DivPrune's before the
     /// backbone, FastV's and SparseVLM's inside the forward) count as token selection, and in
     /// the total.
@@ -114,6 +119,11 @@ pub struct SetSizes {
     pub p_reuse: usize,
 }
 
+/// End-to-end latency of a step (routing + model), ms.
+pub fn end_to_end_ms(out: &StepOutput) -> f64 {
+    (out.timings.model + out.timings.routing.total).as_secs_f64() * 1e3
+}
+
 impl StepRecord {
     /// The record of a query at frame `t` that executes `executed` actions, with nothing
     /// matched yet.
@@ -123,6 +133,7 @@ impl StepRecord {
             t,
             model_ms: out.timings.model.as_secs_f64() * 1e3,
             capture_ms: out.timings.capture.as_secs_f64() * 1e3,
+            vanilla_ms: None,
             routing_ms: out.timings.routing.into(),
             flops: out.flops.total(),
             flops_convention: out.flops.convention_total(),

@@ -17,6 +17,7 @@ use tvcache_types::Retention;
 
 use crate::replay::proxy::{MatchRule, matches, normalized_l1};
 use crate::replay::query::{as_frames, observation, query_frames};
+use crate::replay::record::end_to_end_ms;
 use crate::replay::{Chunk, EpisodeRecord, StepRecord};
 
 /// Replays episodes through one method.
@@ -76,9 +77,10 @@ impl Replayer {
         Ok(chunks)
     }
 
-    /// Replays one episode; `ranges` are the expert action ranges of its task. `reference`, if
-    /// given, holds the full-token chunk of every query ([`Replayer::reference`]); otherwise
-    /// the full-token model runs beside the method at every query.
+    /// Replays one episode; `ranges` are the expert action ranges of its task. The full-token
+    /// model runs beside the method at every query, for the paired timing; `reference`, if
+    /// given, holds its chunk of every query ([`Replayer::reference`]), which the match is
+    /// then taken against.
     pub fn episode(
         &mut self,
         ep: &Episode,
@@ -102,14 +104,25 @@ impl Replayer {
             let pixels = query_frames(ep, t, &model)?;
             let frames = as_frames(&pixels, &model)?;
             let obs = observation(ep, t, &frames, &model);
-            let out = self.session.step(&obs)?;
+            // The full-token model on the same query beside the method: besides its actions
+            // (unless the reference holds them), its latency is this query's paired Vanilla
+            // timing (the same work at the same moment of a shared machine). The two take turns
+            // at going first, so neither gains from the other having warmed the caches.
+            let (out, full) = if q % 2 == 0 {
+                let out = self.session.step(&obs)?;
+                (out, self.reference.step(&obs)?)
+            } else {
+                let full = self.reference.step(&obs)?;
+                (self.session.step(&obs)?, full)
+            };
             let full_actions = match reference {
                 _ if vanilla => out.actions.clone(),
                 Some(chunks) => chunks[q].clone(),
-                None => self.reference.step(&obs)?.actions,
+                None => full.actions.clone(),
             };
             let executed = self.query_every.min(ep.len() - t);
             let mut rec = StepRecord::new(t, executed, &out);
+            rec.vanilla_ms = Some(end_to_end_ms(&full));
             let executed_rows = out
                 .actions
                 .iter()

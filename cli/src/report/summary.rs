@@ -87,6 +87,11 @@ pub struct Timing {
     /// Control frequency 1 / mean end-to-end latency, Hz.
     #[serde(deserialize_with = "number")]
     pub control_hz: f64,
+    /// Mean end-to-end latency of the full-token model on the same queries, each timed right
+    /// after the method's step (the paired Vanilla timing; NaN where some query has none, and
+    /// in results written before it was measured).
+    #[serde(default = "not_measured", deserialize_with = "number")]
+    pub vanilla_ms: f64,
     /// Mean routing cost by component: patch similarity, head filtering, token selection,
     /// reuse-layer selection, bookkeeping, total.
     #[serde(deserialize_with = "numbers")]
@@ -212,12 +217,14 @@ pub fn timing(episodes: &[EpisodeRecord]) -> Timing {
         .unwrap_or(f64::NAN);
     }
     let latency = three(&e2e);
+    let paired: Option<Vec<f64>> = steps.iter().map(|s| s.vanilla_ms).collect();
     Timing {
         measured: steps.len(),
         latency_ms: latency,
         model_ms: three(&model),
         capture_ms: mean(&capture).unwrap_or(f64::NAN),
         control_hz: 1e3 / latency[0],
+        vanilla_ms: paired.and_then(|v| mean(&v)).unwrap_or(f64::NAN),
         routing_ms: routing,
     }
 }
@@ -254,6 +261,7 @@ mod tests {
             t: 0,
             model_ms: 1.0,
             capture_ms: 0.0,
+            vanilla_ms: Some(2.0),
             routing_ms: RoutingMs::default(),
             flops: 2_000_000_000,
             flops_convention: 1e9,
@@ -320,5 +328,20 @@ mod tests {
         assert!(back.latency_ms[0].is_nan() && back.control_hz.is_nan());
         let bad = text.replace("\"model_ms\":[null,null,null]", "\"model_ms\":[1.0]");
         assert!(serde_json::from_str::<Timing>(&bad).is_err(), "{bad}");
+    }
+
+    /// The paired Vanilla latency is the mean over the measured queries; one query without it
+    /// leaves it unmeasured rather than averaged over fewer queries.
+    #[test]
+    fn paired_vanilla_latency_by_hand() {
+        let mut steps: Vec<StepRecord> = (0..WARMUP_QUERIES + 2)
+            .map(|_| step(1, 1, vec![]))
+            .collect();
+        steps[WARMUP_QUERIES].vanilla_ms = Some(3.0);
+        steps[WARMUP_QUERIES + 1].vanilla_ms = Some(5.0);
+        let t = timing(&[episode(steps.clone())]);
+        assert_eq!((t.vanilla_ms, t.latency_ms[0]), (4.0, 1.0));
+        steps[WARMUP_QUERIES].vanilla_ms = None;
+        assert!(timing(&[episode(steps)]).vanilla_ms.is_nan());
     }
 }

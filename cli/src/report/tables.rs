@@ -411,25 +411,30 @@ fn main_timing(entries: &[&Entry]) -> Table {
         .iter()
         .map(|e| {
             let t = &e.result.summary.timing;
+            // Vanilla's latency on the same queries, timed beside the method's (paired); from
+            // the Vanilla row for results that hold no paired timing.
+            let vanilla = if t.vanilla_ms.is_finite() {
+                Some(t.vanilla_ms)
+            } else {
+                base.map(|b| b.latency_ms[0])
+            };
             let mut r = key(e);
             r.push(num(t.latency_ms[0], 2));
-            r.push(base.map_or_else(String::new, |b| ratio(b.latency_ms[0], t.latency_ms[0])));
+            r.push(vanilla.map_or_else(String::new, |v| ratio(v, t.latency_ms[0])));
             r.push(num(t.latency_ms[1], 2));
             r.push(num(t.latency_ms[2], 2));
             r.push(num(t.model_ms[0], 2));
             r.push(num(t.control_hz, 2));
-            r.push(base.map_or_else(String::new, |b| ratio(t.control_hz, b.control_hz)));
+            r.push(vanilla.map_or_else(String::new, |v| ratio(v, t.latency_ms[0])));
             r.push(num(t.routing_ms[5], 3));
             r.push(num(t.capture_ms, 3));
-            r.push(base.map_or_else(String::new, |b| {
-                num(100.0 * t.capture_ms / b.latency_ms[0], 1)
-            }));
+            r.push(vanilla.map_or_else(String::new, |v| num(100.0 * t.capture_ms / v, 1)));
             r
         })
         .collect();
     let mut notes = vec![
         format!(
-            "Latency: end-to-end (routing + model) per query, mean over the queries after the first {WARMUP_QUERIES}, with p50 and p95; × = Vanilla's / the method's. Control (Hz) = 1000 / mean latency; × = the method's / Vanilla's. Capture: of the model time, what assembling the attention the method reads costs (the per-head block, head means or VLA-Cache's full entropy, from the probabilities the attention kernel keeps for those rows), mean per query and as a share of Vanilla's latency."
+            "Latency: end-to-end (routing + model) per query, mean over the queries after the first {WARMUP_QUERIES}, with p50 and p95. × vs vanilla is paired: the full-token model runs on every query beside the method, in the same run, the two taking turns at going first, and × = its mean latency on those queries / the method's (so a slow stretch of a shared machine falls on both; Vanilla's own row shows how close two identical forwards come). Control (Hz) = 1000 / mean latency; × = the same ratio. Capture: of the model time, what assembling the attention the method reads costs (the per-head block, head means or VLA-Cache's full entropy, from the probabilities the attention kernel keeps for those rows), mean per query and as a share of the paired Vanilla latency."
         ),
         "Measured on one machine, one run: not checked by `cargo xtask reproduce --check`."
             .to_owned(),
@@ -653,6 +658,7 @@ mod tests {
                     model_ms: [ms; 3],
                     capture_ms: 0.0,
                     control_hz: 1e3 / ms,
+                    vanilla_ms: f64::NAN,
                     routing_ms: [0.0; 6],
                 },
             },
@@ -769,6 +775,15 @@ mod tests {
         // Without a Vanilla cell there is nothing to divide by.
         let alone = build(&entries[..1]);
         check(column(&alone[0], 0, "× vs vanilla").into(), "");
+        // A paired timing is divided by instead of the Vanilla row's: 60 ms / 40 ms, and the
+        // capture as a share of the paired 60 ms.
+        let mut paired = entries.clone();
+        paired[0].result.summary.timing.vanilla_ms = 60.0;
+        paired[0].result.summary.timing.capture_ms = 3.0;
+        let timing = &build(&paired)[1];
+        check(column(timing, 2, "× vs vanilla").into(), "1.50");
+        check(column(timing, 2, "× vs vanilla (Hz)").into(), "1.50");
+        check(column(timing, 2, "Capture (% of vanilla)").into(), "5.0");
     }
 
     #[test]

@@ -1,8 +1,9 @@
-//! Latency of the planned forward against its FLOPs, on a reference-size backbone.
+//! Latency of the planned forward against its FLOPs, on a reference-size backbone and on the
+//! bundled policy's.
 //!
-//! `cargo bench -p tvcache-model --bench forward` prints, for the full forward and for plans
-//! reusing 50 / 75 / 87.5 % of the visual tokens from the first layer on and from the middle
-//! layer on: median latency, exact FLOPs, the FLOPs reduction and latency speedup against the
+//! `cargo bench -p tvcache-model --bench forward` prints, for the reference-size backbone and
+//! the bundled policy's, for the full forward and for plans reusing 50 / 75 / 87.5 % of the
+//! visual tokens from the first layer on and from the middle layer on: median latency, exact FLOPs, the FLOPs reduction and latency speedup against the
 //! full forward measured in the same run, and their ratio (latency speedup ÷ FLOPs reduction;
 //! the paper's OpenVLA-OFT gets 1.44× from 2.45×, i.e. 0.59).
 //!
@@ -128,22 +129,33 @@ struct Measured {
     rows: usize,
 }
 
+/// Every plan's samples, the plans taken in turn (one forward of each per round), so a slow
+/// stretch of a shared machine falls on every plan alike rather than on whichever ran then.
 fn measure(setup: &Setup, embeds: &Tensor<2>) -> Vec<Measured> {
     let cfg = *setup.model.config();
     let layout = &setup.layout;
     let mut cache = setup.model.new_cache(layout.visual, None).expect("cache");
-    let mut out = Vec::new();
-    for (name, plan) in plans(cfg.layers, layout.visual) {
-        // Fill the cache with a full step so every reuse can be served.
-        let mut full = Plan::compute_all(cfg.layers, layout.visual);
-        setup
-            .model
-            .forward_planned(embeds.clone(), layout, &mut full, &mut cache, &mut NoProbe)
-            .expect("forward");
-        let mut samples = Vec::with_capacity(RUNS);
-        let (mut flops, mut hidden, mut rows) = (0, Vec::new(), 0);
-        for i in 0..WARMUP + RUNS {
-            let mut p = plan.clone();
+    let mut out: Vec<Measured> = plans(cfg.layers, layout.visual)
+        .into_iter()
+        .map(|(name, plan)| Measured {
+            name,
+            plan,
+            samples: Vec::with_capacity(RUNS),
+            flops: 0,
+            hidden: Vec::new(),
+            rows: 0,
+        })
+        .collect();
+    // Fill the cache with a full step so every reuse can be served; a plan's forward rewrites
+    // only entries of the same input, so the cache stays servable for the next plan.
+    let mut full = Plan::compute_all(cfg.layers, layout.visual);
+    setup
+        .model
+        .forward_planned(embeds.clone(), layout, &mut full, &mut cache, &mut NoProbe)
+        .expect("forward");
+    for i in 0..WARMUP + RUNS {
+        for m in out.iter_mut() {
+            let mut p = m.plan.clone();
             let start = Instant::now();
             let result = setup
                 .model
@@ -152,22 +164,14 @@ fn measure(setup: &Setup, embeds: &Tensor<2>) -> Vec<Measured> {
             // Reading the result back waits for the backend to finish.
             let data = result.hidden.into_data();
             let elapsed = start.elapsed().as_secs_f64() * 1e3;
-            assert_eq!(p, plan, "the cache refused a reuse");
+            assert_eq!(p, m.plan, "the cache refused a reuse");
             if i >= WARMUP {
-                samples.push(elapsed);
+                m.samples.push(elapsed);
             }
-            flops = result.flops.total();
-            rows = result.positions.len();
-            hidden = data.try_to_vec::<f32>().expect("f32 hidden states");
+            m.flops = result.flops.total();
+            m.rows = result.positions.len();
+            m.hidden = data.try_to_vec::<f32>().expect("f32 hidden states");
         }
-        out.push(Measured {
-            name,
-            plan,
-            samples,
-            flops,
-            hidden,
-            rows,
-        });
     }
     out
 }
@@ -326,16 +330,15 @@ fn train_step(dir: &Path) {
 }
 
 fn main() {
+    // As the `tvcache` binary runs (`cli/src/main.rs`).
+    tvcache_model::join_thread_pool();
     let args: Vec<String> = std::env::args().collect();
     let peer = args
         .iter()
         .position(|a| a == "--peer")
         .map(|i| PathBuf::from(args.get(i + 1).expect("--peer DIR")));
     let device = Backend::default().device();
-    let setups = match peer {
-        Some(_) => vec![bench_setup(&device), bundled_setup(&device)],
-        None => vec![bench_setup(&device)],
-    };
+    let setups = vec![bench_setup(&device), bundled_setup(&device)];
     for setup in &setups {
         let (values, embeds) = input_embeds(setup, &device);
         let rows = measure(setup, &embeds);

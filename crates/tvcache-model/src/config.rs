@@ -149,6 +149,13 @@ impl LlamaConfig {
                 "must be positive and even for rotary embeddings",
             ));
         }
+        if head_dim > crate::kernels::MAX_HEAD_DIM {
+            return Err(bad(
+                "head_dim",
+                head_dim.to_string(),
+                "is above the attention kernel's largest head dimension, 256",
+            ));
+        }
         if hf.hidden_act != "silu" {
             return Err(bad(
                 "hidden_act",
@@ -277,6 +284,10 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("rope_type") && err.contains("yarn"), "{err}");
+        let err = parse(&format!("{{{BASE}, \"head_dim\": 512}}"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("head_dim") && err.contains("512"), "{err}");
     }
 
     #[test]

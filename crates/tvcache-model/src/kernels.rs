@@ -18,12 +18,16 @@
 //! same numbers and `reproduce --check` can compare them exactly.
 
 use std::ops::Range;
+use std::time::{Duration, Instant};
 
 use pulp::{Scalar, Simd, WithSimd};
-use tvcache_types::entropy::{LANES, vectorized};
+use tvcache_types::entropy::{LANES, sum_x_ln_x, vectorized};
 
 /// Query rows per block: the scores of a block share every load of the keys.
 const ROWS: usize = 4;
+
+/// The largest head dimension the attention kernel takes (LLaMA's and OpenVLA's is 128).
+pub const MAX_HEAD_DIM: usize = 256;
 
 /// `e^x` for `f32`, branch-free and vectorisable; relative error below 3e-7 (a few ulp).
 ///
@@ -80,10 +84,11 @@ pub fn swiglu(gate: &[f32], up: &[f32]) -> Vec<f32> {
 pub struct AttentionInput<'a> {
     /// `[B, N_H, n_q, hd]`.
     pub q: &'a [f32],
-    /// `[B, N_KV, n_k, hd]`.
-    pub k: &'a [f32],
-    /// `[B, N_KV, n_k, hd]`.
-    pub v: &'a [f32],
+    /// The keys transposed, `[B, N_KV, hd, padded_keys(n_k)]`, zero beyond `n_k`
+    /// ([`transpose_keys`]).
+    pub kt: &'a [f32],
+    /// The values transposed, `[B, N_KV, hd, padded_keys(n_k)]`, zero beyond `n_k`.
+    pub vt: &'a [f32],
     /// `[n_q, n_k]`, `true` where the query may not see the key; the same for every head.
     pub mask: &'a [bool],
     /// Batch `B`.
@@ -156,26 +161,19 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
     let keep = input.keep.clone().unwrap_or(0..0);
     let group = heads / kv_heads;
     // Padded keys are masked and their keys and values zero.
-    let n_kp = n_k.div_ceil(KEY_PAD) * KEY_PAD;
-    // The mask as an additive term, −∞ where masked or padded: `s·scale + m` in one rounding
-    // is `s·scale` where `m = 0` and −∞ where `m = −∞`.
-    let mut mask = vec![f32::NEG_INFINITY; n_q * n_kp];
-    for (row, seen) in mask
-        .chunks_exact_mut(n_kp)
-        .zip(input.mask.chunks_exact(n_k))
-    {
-        for (m, &hidden) in row.iter_mut().zip(seen) {
-            *m = if hidden { f32::NEG_INFINITY } else { 0.0 };
-        }
-    }
-    // Every key/value head transposed to [hd, n_kp] once, shared by its group.
-    let transposed: Vec<(Vec<f32>, Vec<f32>)> = on_pool(batch * kv_heads, |bk| {
-        let at = bk * n_k * hd;
-        (
-            transpose_padded(&input.k[at..at + n_k * hd], n_k, hd, n_kp),
-            transpose_padded(&input.v[at..at + n_k * hd], n_k, hd, n_kp),
-        )
-    });
+    let n_kp = padded_keys(n_k);
+    let mask = additive_mask(input.mask, n_q, n_k);
+    assert!(
+        hd <= MAX_HEAD_DIM,
+        "head dimension {hd} above {MAX_HEAD_DIM}"
+    );
+    let block = hd * n_kp;
+    assert_eq!(input.kt.len(), batch * kv_heads * block, "transposed keys");
+    assert_eq!(
+        input.vt.len(),
+        batch * kv_heads * block,
+        "transposed values"
+    );
     let scale = 1.0 / (hd as f32).sqrt();
     // Each head writes its kept rows straight into its part of `probs`, every value of it.
     let needed = batch * heads * keep.len() * n_k;
@@ -186,7 +184,8 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
     }
     let run = |bh: usize, probs: &mut [f32]| {
         let (b, h) = (bh / heads, bh % heads);
-        let (kt, vt) = &transposed[b * kv_heads + h / group];
+        let kv = (b * kv_heads + h / group) * block;
+        let (kt, vt) = (&input.kt[kv..kv + block], &input.vt[kv..kv + block]);
         let at = bh * n_q * hd;
         let head = Head {
             q: &input.q[at..at + n_q * hd],
@@ -225,6 +224,192 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
     out
 }
 
+/// The mask as an additive term, `[n_q, padded_keys(n_k)]`, −∞ where masked or padded:
+/// `s·scale + m` in one rounding is `s·scale` where `m = 0` and −∞ where `m = −∞`.
+fn additive_mask(mask: &[bool], n_q: usize, n_k: usize) -> Vec<f32> {
+    let n_kp = padded_keys(n_k);
+    let mut out = vec![f32::NEG_INFINITY; n_q * n_kp];
+    for (row, seen) in out.chunks_exact_mut(n_kp).zip(mask.chunks_exact(n_k)) {
+        for (m, &hidden) in row.iter_mut().zip(seen) {
+            *m = if hidden { f32::NEG_INFINITY } else { 0.0 };
+        }
+    }
+    out
+}
+
+/// What [`attention_with_entropy`] returns.
+#[derive(Debug, Clone)]
+pub struct EntropyAttention {
+    /// As [`AttentionOutput::out`].
+    pub out: Vec<f32>,
+    /// Per query row, `Σ_k p̄_k ln p̄_k` of its probabilities averaged over the heads
+    /// (`p̄ = (p⁰ + p¹ + …)/N_H`, the heads added in order), `[B, n_q]`.
+    pub mean_x_ln_x: Vec<f64>,
+    /// CPU time spent averaging the heads and taking the sums, over every task.
+    pub entropy_cpu: Duration,
+}
+
+/// At most this many query rows per task of [`attention_with_entropy`].
+const ENTROPY_ROWS: usize = 32;
+
+/// [`attention_into`] that also returns, per query row, `Σ p̄ ln p̄` of the head-averaged
+/// probabilities (VLA-Cache's layer entropy is their mean, `planned::full_attention_entropy`).
+///
+/// The work is split by blocks of query rows instead of by heads: a task runs every head for
+/// its rows in head order, so the heads' probabilities of a row are added while they are in
+/// the core's cache, and no `[N_H, n_q, n_k]` block goes through memory. Each row's numbers are
+/// those [`attention_into`] computes (a head's rows do not depend on which other rows it runs
+/// with), so the output and the kept rows have the same bits; the sums those of
+/// `full_attention_entropy` on the kept probabilities.
+pub fn attention_with_entropy(
+    input: &AttentionInput<'_>,
+    probs: &mut Vec<f32>,
+) -> EntropyAttention {
+    entropy_on(input, probs, Width::Widest)
+}
+
+fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> EntropyAttention {
+    let &AttentionInput {
+        batch,
+        heads,
+        kv_heads,
+        n_q,
+        n_k,
+        hd,
+        ..
+    } = input;
+    let keep = input.keep.clone().unwrap_or(0..0);
+    let group = heads / kv_heads;
+    let n_kp = padded_keys(n_k);
+    let mask = additive_mask(input.mask, n_q, n_k);
+    assert!(
+        hd <= MAX_HEAD_DIM,
+        "head dimension {hd} above {MAX_HEAD_DIM}"
+    );
+    let block = hd * n_kp;
+    assert_eq!(input.kt.len(), batch * kv_heads * block, "transposed keys");
+    assert_eq!(
+        input.vt.len(),
+        batch * kv_heads * block,
+        "transposed values"
+    );
+    let scale = 1.0 / (hd as f32).sqrt();
+    // Blocks of at most ENTROPY_ROWS rows, as many as a multiple of the threads, so they share
+    // the threads evenly.
+    let threads = rayon::current_num_threads().max(1);
+    let blocks = n_q.div_ceil(ENTROPY_ROWS * threads).max(1) * threads;
+    let per_block = n_q.div_ceil(blocks).max(1);
+    let blocks = n_q.div_ceil(per_block);
+    struct Done {
+        out: Vec<f32>,
+        x_ln_x: Vec<f64>,
+        kept: Vec<f32>,
+        kept_rows: Range<usize>,
+        cpu: Duration,
+    }
+    let done: Vec<Done> = on_pool(batch * blocks, |task| {
+        let (b, first) = (task / blocks, (task % blocks) * per_block);
+        let rows = first..(first + per_block).min(n_q);
+        let len = rows.len();
+        let kept_rows =
+            keep.start.max(rows.start)..keep.end.min(rows.end).max(keep.start.max(rows.start));
+        let mut out = vec![0.0f32; len * heads * hd];
+        let mut local = vec![0.0f32; len * n_k];
+        let mut sum = vec![0.0f32; len * n_k];
+        let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
+        let mut cpu = Duration::ZERO;
+        for h in 0..heads {
+            let bh = b * heads + h;
+            let kv = (b * kv_heads + h / group) * block;
+            let at = (bh * n_q + rows.start) * hd;
+            let head = Head {
+                q: &input.q[at..at + len * hd],
+                kt: &input.kt[kv..kv + block],
+                vt: &input.vt[kv..kv + block],
+                mask: &mask[rows.start * n_kp..rows.end * n_kp],
+                n_q: len,
+                n_k,
+                n_kp,
+                hd,
+                scale,
+                keep: 0..len,
+                probs: &mut local,
+            };
+            let o = dispatch(head, width);
+            for r in 0..len {
+                out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
+            }
+            for r in kept_rows.clone() {
+                kept.extend_from_slice(&local[(r - rows.start) * n_k..][..n_k]);
+            }
+            let start = Instant::now();
+            if h == 0 {
+                sum.copy_from_slice(&local);
+            } else {
+                vectorized(
+                    #[inline(always)]
+                    || {
+                        for (s, &p) in sum.iter_mut().zip(&local) {
+                            *s += p;
+                        }
+                    },
+                );
+            }
+            cpu += start.elapsed();
+        }
+        let start = Instant::now();
+        let x_ln_x = vectorized(
+            #[inline(always)]
+            || {
+                sum.chunks_exact_mut(n_k)
+                    .map(|row| {
+                        for m in row.iter_mut() {
+                            *m /= heads as f32;
+                        }
+                        f64::from(sum_x_ln_x(row))
+                    })
+                    .collect()
+            },
+        );
+        cpu += start.elapsed();
+        Done {
+            out,
+            x_ln_x,
+            kept,
+            kept_rows,
+            cpu,
+        }
+    });
+    let needed = batch * heads * keep.len() * n_k;
+    if probs.len() > needed {
+        probs.truncate(needed);
+    } else {
+        probs.resize(needed, 0.0);
+    }
+    let mut out = Vec::with_capacity(batch * n_q * heads * hd);
+    let mut mean_x_ln_x = Vec::with_capacity(batch * n_q);
+    let mut entropy_cpu = Duration::ZERO;
+    for (task, d) in done.into_iter().enumerate() {
+        let b = task / blocks;
+        out.extend_from_slice(&d.out);
+        mean_x_ln_x.extend_from_slice(&d.x_ln_x);
+        entropy_cpu += d.cpu;
+        let n = d.kept_rows.len();
+        for h in 0..heads {
+            for (i, r) in d.kept_rows.clone().enumerate() {
+                let dst = ((b * heads + h) * keep.len() + r - keep.start) * n_k;
+                let src = (h * n + i) * n_k;
+                probs[dst..dst + n_k].copy_from_slice(&d.kept[src..src + n_k]);
+            }
+        }
+    }
+    EntropyAttention {
+        out,
+        mean_x_ln_x,
+        entropy_cpu,
+    }
+}
+
 /// Runs `op` compiled for the widest vector unit the CPU has that `width` allows, else for the
 /// baseline.
 #[inline(always)]
@@ -252,12 +437,23 @@ fn on_pool<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
     (0..n).into_par_iter().map(f).collect()
 }
 
-/// `[n, hd]` rows → `[hd, n_p]` columns, zero beyond `n`.
-fn transpose_padded(x: &[f32], n: usize, hd: usize, n_p: usize) -> Vec<f32> {
-    let mut t = vec![0.0f32; hd * n_p];
-    for j in 0..n {
-        for d in 0..hd {
-            t[d * n_p + j] = x[j * hd + d];
+/// The key count `n_k` padded to a multiple of [`KEY_PAD`]: the row length of the transposed
+/// keys and values [`attention`] reads.
+pub fn padded_keys(n_k: usize) -> usize {
+    n_k.div_ceil(KEY_PAD) * KEY_PAD
+}
+
+/// Keys (or values) of `groups` heads, `[groups, n, hd]` rows → `[groups, hd, padded_keys(n)]`
+/// columns, zero beyond `n`: the layout [`attention`] reads.
+pub fn transpose_keys(x: &[f32], groups: usize, n: usize, hd: usize) -> Vec<f32> {
+    let n_p = padded_keys(n);
+    let mut t = vec![0.0f32; groups * hd * n_p];
+    for g in 0..groups {
+        let (x, t) = (&x[g * n * hd..(g + 1) * n * hd], &mut t[g * hd * n_p..]);
+        for j in 0..n {
+            for d in 0..hd {
+                t[d * n_p + j] = x[j * hd + d];
+            }
         }
     }
     t
@@ -292,14 +488,16 @@ impl WithSimd for Head<'_> {
         let (n_q, n_k, n_kp, hd) = (self.n_q, self.n_k, self.n_kp, self.hd);
         let mut out = vec![0.0f32; n_q * hd];
         let mut scores = vec![0.0f32; ROWS * n_kp];
+        let mut lanes = vec![0.0f32; ROWS * hd * LANES];
         let mut i = 0;
         while i < n_q {
             let rows = (n_q - i).min(ROWS);
             if rows == ROWS {
-                self.block::<S, ROWS>(simd, i, &mut scores, &mut out);
+                self.block::<S, ROWS>(simd, i, &mut scores, &mut lanes, &mut out);
             } else {
                 for r in 0..rows {
-                    self.block::<S, 1>(simd, i + r, &mut scores[r * n_kp..], &mut out);
+                    let scores = &mut scores[r * n_kp..];
+                    self.block::<S, 1>(simd, i + r, scores, &mut lanes, &mut out);
                 }
             }
             for r in 0..rows {
@@ -323,6 +521,7 @@ impl Head<'_> {
         simd: S,
         first: usize,
         scores: &mut [f32],
+        lanes: &mut [f32],
         out: &mut [f32],
     ) {
         let (hd, n_kp) = (self.hd, self.n_kp);
@@ -356,8 +555,12 @@ impl Head<'_> {
             softmax(&mut scores[r * n_kp..(r + 1) * n_kp], mask, self.scale);
         }
         // Values: out[r][d] = Σ_j p[r][j]·v[j][d] in LANES partial sums (key j into sum
-        // j mod LANES), `LANES / w` registers per sum set.
+        // j mod LANES), `LANES / w` registers per sum set; partial sum `l` of output
+        // `o = r·hd + d` goes to `lanes[l·R·hd + o]`, and the partial sums are added in lane
+        // order for all the block's outputs at once, in vectors (rather than one output's chain
+        // after another's).
         let regs = LANES / w;
+        let outputs = R * hd;
         for d in 0..hd {
             let mut acc = [[zero; LANES]; R];
             for jc in (0..row_regs).step_by(regs) {
@@ -370,11 +573,20 @@ impl Head<'_> {
                 }
             }
             for (r, sums) in acc.iter().enumerate() {
-                let mut lanes = [0.0f32; LANES];
-                let (lane_regs, _) = S::as_mut_simd_f32s(&mut lanes);
+                let at = (r * hd + d) * LANES;
+                let (lane_regs, _) = S::as_mut_simd_f32s(&mut lanes[at..at + LANES]);
                 lane_regs.copy_from_slice(&sums[..regs]);
-                out[(first + r) * hd + d] = lane_sum(&lanes);
             }
+        }
+        let mut sums = [0.0f32; ROWS * MAX_HEAD_DIM];
+        let sums = &mut sums[..outputs];
+        for l in 0..LANES {
+            for (o, s) in sums.iter_mut().enumerate() {
+                *s += lanes[o * LANES + l];
+            }
+        }
+        for r in 0..R {
+            out[(first + r) * hd..][..hd].copy_from_slice(&sums[r * hd..(r + 1) * hd]);
         }
     }
 }
@@ -418,6 +630,10 @@ fn lane_sum(acc: &[f32; LANES]) -> f32 {
 
 /// Columns of one weight panel: two AVX-512 registers.
 const PANEL: usize = 32;
+
+/// Input rows per block of the matmul at 16 lanes: every weight register loaded serves this many
+/// rows.
+const MATMUL_ROWS: usize = 8;
 
 /// A weight `[d, m]` (burn's `Linear` layout, `y = x·W`) in column panels of [`PANEL`]: panel
 /// `p` holds columns `32p..32p + 32` of every row, zero beyond `m`, so a matmul streams it in
@@ -471,15 +687,16 @@ fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, width: Width) -> Vec<f32> {
     if out.is_empty() {
         return out;
     }
-    // Whole blocks of rows per thread; a short input, or a product too small to pay for waking
-    // another thread (below 2²² multiply-adds, our choice from the bundled model's
-    // projections), stays on one.
-    let threads = if n * w.d * w.m < 1 << 22 {
+    // Whole blocks of rows per thread; a short input, or a product too small to pay for
+    // handing half to another thread (below 2¹⁹ multiply-adds, our choice: measured on the
+    // bundled model's projections with the forward inside the pool, where a split costs a
+    // join rather than a wake-up), stays on one.
+    let threads = if n * w.d * w.m < 1 << 19 {
         1
     } else {
         rayon::current_num_threads().max(1)
     };
-    let chunk = n.div_ceil(threads).div_ceil(ROWS).max(2) * ROWS;
+    let chunk = n.div_ceil(threads).div_ceil(MATMUL_ROWS).max(1) * MATMUL_ROWS;
     use rayon::prelude::*;
     out.par_chunks_mut(chunk * w.m)
         .enumerate()
@@ -512,9 +729,10 @@ impl WithSimd for MatmulRows<'_> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        // Eight accumulators either way: 4 rows × 2 registers at 16 lanes, 2 rows × 4 at 8.
+        // 16 accumulators at 16 lanes (8 rows × 2 registers, of AVX-512's 32), 8 at 8 lanes
+        // (2 rows × 4 registers, of AVX2's 16).
         if S::F32_LANES >= 16 {
-            self.run::<S, 4>(simd);
+            self.run::<S, MATMUL_ROWS>(simd);
         } else {
             self.run::<S, 2>(simd);
         }
@@ -583,7 +801,7 @@ mod tests {
     }
 
     /// The straightforward attention in f64: per head, per row.
-    fn reference(input: &AttentionInput<'_>) -> Vec<f64> {
+    fn reference(input: &AttentionInput<'_>, k: &[f32], v: &[f32]) -> Vec<f64> {
         let (b_n, h_n, n_q, n_k, hd) = (input.batch, input.heads, input.n_q, input.n_k, input.hd);
         let g = h_n / input.kv_heads;
         let mut out = vec![0.0; b_n * n_q * h_n * hd];
@@ -594,7 +812,7 @@ mod tests {
                     let q = &input.q[((b * h_n + h) * n_q + i) * hd..][..hd];
                     let s: Vec<f64> = (0..n_k)
                         .map(|j| {
-                            let k = &input.k[(kvh * n_k + j) * hd..][..hd];
+                            let k = &k[(kvh * n_k + j) * hd..][..hd];
                             let dot: f64 = (0..hd).map(|d| q[d] as f64 * k[d] as f64).sum();
                             if input.mask[i * n_k + j] {
                                 f64::NEG_INFINITY
@@ -608,7 +826,7 @@ mod tests {
                     let z: f64 = e.iter().sum();
                     for d in 0..hd {
                         let o: f64 = (0..n_k)
-                            .map(|j| e[j] / z * input.v[(kvh * n_k + j) * hd + d] as f64)
+                            .map(|j| e[j] / z * v[(kvh * n_k + j) * hd + d] as f64)
                             .sum();
                         out[(b * n_q + i) * h_n * hd + h * hd + d] = o;
                     }
@@ -640,8 +858,8 @@ mod tests {
             .collect();
         let input = AttentionInput {
             q: &q,
-            k: &k,
-            v: &v,
+            kt: &transpose_keys(&k, batch * kv_heads, n_k, hd),
+            vt: &transpose_keys(&v, batch * kv_heads, n_k, hd),
             mask: &mask,
             batch,
             heads,
@@ -652,7 +870,7 @@ mod tests {
             keep: Some(1..n_q.min(4)),
         };
         let got = attention(&input);
-        let want = reference(&input);
+        let want = reference(&input, &k, &v);
         for (i, (&g, &w)) in got.out.iter().zip(&want).enumerate() {
             assert!((g as f64 - w).abs() < 1e-5, "out[{i}]: {g} vs {w}");
         }
@@ -680,8 +898,8 @@ mod tests {
         let mask: Vec<bool> = (0..n_q * n_k).map(|x| x % n_k > x / n_k + 22).collect();
         let input = AttentionInput {
             q: &q,
-            k: &k,
-            v: &v,
+            kt: &transpose_keys(&k, kv_heads, n_k, hd),
+            vt: &transpose_keys(&v, kv_heads, n_k, hd),
             mask: &mask,
             batch: 1,
             heads,
@@ -735,6 +953,65 @@ mod tests {
         }
     }
 
+    /// Split by row blocks, with the head-averaged sums: the same output and kept rows, to the
+    /// bit, as the head-parallel kernel, and the sums of its probabilities averaged over the
+    /// heads in order, at every width; over more rows than one task takes, in two batches.
+    #[test]
+    fn entropy_attention_is_the_head_parallel_one() {
+        let (batch, heads, kv_heads, n_q, n_k, hd) = (2, 4, 2, 70, 75, 12);
+        let q = values(batch * heads * n_q * hd, 11);
+        let k = values(batch * kv_heads * n_k * hd, 12);
+        let v = values(batch * kv_heads * n_k * hd, 13);
+        let mask: Vec<bool> = (0..n_q * n_k).map(|x| x % n_k > x / n_k + 10).collect();
+        let (kt, vt) = (
+            transpose_keys(&k, batch * kv_heads, n_k, hd),
+            transpose_keys(&v, batch * kv_heads, n_k, hd),
+        );
+        let input = |keep| AttentionInput {
+            q: &q,
+            kt: &kt,
+            vt: &vt,
+            mask: &mask,
+            batch,
+            heads,
+            kv_heads,
+            n_q,
+            n_k,
+            hd,
+            keep,
+        };
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let mut all = Vec::new();
+        let out = attention_on(&input(Some(0..n_q)), &mut all, Width::Baseline);
+        let mut want = Vec::new();
+        for b in 0..batch {
+            for i in 0..n_q {
+                let row = |h: usize| &all[((b * heads + h) * n_q + i) * n_k..][..n_k];
+                let mut mean = row(0).to_vec();
+                for h in 1..heads {
+                    for (m, &p) in mean.iter_mut().zip(row(h)) {
+                        *m += p;
+                    }
+                }
+                for m in mean.iter_mut() {
+                    *m /= heads as f32;
+                }
+                want.push(f64::from(sum_x_ln_x(&mean)).to_bits());
+            }
+        }
+        let keep = 20..45;
+        let mut kept_want = Vec::new();
+        attention_on(&input(Some(keep.clone())), &mut kept_want, Width::Baseline);
+        for width in [Width::Widest, Width::Avx2, Width::Baseline] {
+            let mut kept = vec![7.0; 5];
+            let got = entropy_on(&input(Some(keep.clone())), &mut kept, width);
+            assert_eq!(bits(&got.out), bits(&out), "{width:?}");
+            assert_eq!(bits(&kept), bits(&kept_want), "{width:?}");
+            let sums: Vec<u64> = got.mean_x_ln_x.iter().map(|x| x.to_bits()).collect();
+            assert_eq!(sums, want, "{width:?}");
+        }
+    }
+
     #[test]
     fn attention_matches_the_definition() {
         check(1, 8, 8, 37, 37, 12);
@@ -749,8 +1026,8 @@ mod tests {
         let mask = vec![true, true];
         let got = attention(&AttentionInput {
             q: &q,
-            k: &k,
-            v: &v,
+            kt: &transpose_keys(&k, 1, 2, 4),
+            vt: &transpose_keys(&v, 1, 2, 4),
             mask: &mask,
             batch: 1,
             heads: 1,

@@ -21,6 +21,7 @@
 mod config;
 mod error;
 pub mod flops;
+mod host;
 mod init;
 pub mod kernels;
 mod llama;
@@ -73,6 +74,19 @@ impl Backend {
             Backend::NdArray => Device::ndarray(),
         }
     }
+}
+
+/// Makes the calling thread one of the threads of rayon's global pool (the one the kernels and
+/// burn-flex run on), with as many threads in all as the machine has cores; call it first thing
+/// in `main`. A parallel region started from a thread outside the pool hands its work to a pool
+/// thread and sleeps until it is done, a wake-up each way, and a forward starts several per
+/// layer; from a pool thread it is a join. Returns whether it took effect (`false` once the
+/// pool has been built).
+pub fn join_thread_pool() -> bool {
+    rayon::ThreadPoolBuilder::new()
+        .use_current_thread()
+        .build_global()
+        .is_ok()
 }
 
 /// Writes `bytes` to `path` whole or not at all (`tvcache_fs`), the error naming the file.

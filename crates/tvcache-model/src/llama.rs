@@ -9,12 +9,11 @@ use burn::module::Module;
 use burn::nn::{Linear, RmsNorm};
 use burn::tensor::activation::{silu, softmax};
 use std::cell::OnceCell;
-use std::ops::Range;
-use std::sync::OnceLock;
 
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::config::LlamaConfig;
+use crate::host::{HostCache, HostModel};
 use crate::init::Init;
 use crate::kernels;
 
@@ -29,9 +28,6 @@ pub(crate) struct Attention {
     pub(crate) v_proj: Linear,
     /// `[N_H·hd, d]`.
     pub(crate) o_proj: Linear,
-    /// Q, K, V and O packed for the inference matmul.
-    #[module(skip)]
-    pub(crate) packed: Packed,
 }
 
 /// The SwiGLU MLP: `down(silu(gate(x)) ⊙ up(x))`.
@@ -43,60 +39,6 @@ pub(crate) struct Mlp {
     pub(crate) up_proj: Linear,
     /// `[m, d]`.
     pub(crate) down_proj: Linear,
-    /// Gate, up and down packed for the inference matmul.
-    #[module(skip)]
-    pub(crate) packed: Packed,
-}
-
-/// A module's linear layers packed for [`kernels::matmul`], made on first use off autodiff.
-/// A clone is empty (burn clones skipped fields when it maps a module to a new record or
-/// device), so a packed copy never outlives the weights it was made from.
-#[derive(Debug, Default)]
-pub(crate) struct Packed(OnceLock<Vec<kernels::PackedWeight>>);
-
-impl Clone for Packed {
-    fn clone(&self) -> Self {
-        Packed::default()
-    }
-}
-
-impl Packed {
-    /// The packed weights of `layers`, in order.
-    fn get(&self, layers: &[&Linear]) -> &[kernels::PackedWeight] {
-        self.0.get_or_init(|| {
-            layers
-                .iter()
-                .map(|l| {
-                    let [d, m] = l.weight.dims();
-                    kernels::PackedWeight::new(&host_f32(l.weight.val()), d, m)
-                })
-                .collect()
-        })
-    }
-}
-
-/// `layer.forward(x)` on host rows: the packed matmul with the bias added after it, as burn's
-/// `linear` adds it (the same single rounding per value).
-///
-/// # Shapes
-/// - x: `[rows, d]` → `[rows, m]`
-fn project_host(layer: &Linear, w: &kernels::PackedWeight, x: &[f32], rows: usize) -> Vec<f32> {
-    let mut out = kernels::matmul(x, rows, w);
-    if let Some(bias) = &layer.bias {
-        let bias = host_f32(bias.val());
-        for row in out.chunks_exact_mut(w.cols()) {
-            for (o, &v) in row.iter_mut().zip(&bias) {
-                *o += v;
-            }
-        }
-    }
-    out
-}
-
-/// Host rows `[B·n, m]` as a `[B, n, m]` tensor.
-fn rows_tensor(values: Vec<f32>, [b, n]: [usize; 2], device: &Device) -> Tensor<3> {
-    let m = values.len() / (b * n).max(1);
-    Tensor::from_data(TensorData::new(values, [b, n, m]), device)
 }
 
 /// One pre-norm decoder layer.
@@ -118,6 +60,9 @@ pub(crate) struct DecoderLayer {
 pub(crate) struct Rope {
     cos: Tensor<2>,
     sin: Tensor<2>,
+    /// The same tables on the host, `[max_positions, hd]` row-major, for `host.rs`.
+    host_cos: Vec<f32>,
+    host_sin: Vec<f32>,
 }
 
 /// The backbone.
@@ -131,6 +76,9 @@ pub struct Llama {
     config: LlamaConfig,
     #[module(skip)]
     rope: Rope,
+    /// The weights packed for the host forward (`host.rs`), made on first use off autodiff.
+    #[module(skip)]
+    host: HostCache,
 }
 
 impl Rope {
@@ -154,9 +102,16 @@ impl Rope {
             }
         }
         Rope {
-            cos: Tensor::from_data(TensorData::new(cos, [n, hd]), device),
-            sin: Tensor::from_data(TensorData::new(sin, [n, hd]), device),
+            cos: Tensor::from_data(TensorData::new(cos.clone(), [n, hd]), device),
+            sin: Tensor::from_data(TensorData::new(sin.clone(), [n, hd]), device),
+            host_cos: cos,
+            host_sin: sin,
         }
+    }
+
+    /// The cos and sin tables on the host, `[max_positions, hd]` row-major.
+    pub(crate) fn host_tables(&self) -> (Vec<f32>, Vec<f32>) {
+        (self.host_cos.clone(), self.host_sin.clone())
     }
 
     /// The `[1, n, 1, hd]` cos/sin rows for the given positions, ready to broadcast.
@@ -211,7 +166,7 @@ pub(crate) fn attention_mask(
 /// heads, for burn's ops (autodiff).
 #[derive(Debug, Clone)]
 pub(crate) struct Mask {
-    host: Vec<bool>,
+    pub(crate) host: Vec<bool>,
     shape: [usize; 4],
     device: Device,
     /// Made on first use: only burn's ops (autodiff, the tests) read it.
@@ -248,25 +203,12 @@ pub(crate) fn index_tensor(indices: &[usize], device: &Device) -> Tensor<1, Int>
 }
 
 impl Attention {
-    /// The packed Q, K, V, O weights, off autodiff.
-    fn packed(&self, x: &Tensor<3>) -> Option<&[kernels::PackedWeight]> {
-        (!x.device().is_autodiff()).then(|| {
-            self.packed
-                .get(&[&self.q_proj, &self.k_proj, &self.v_proj, &self.o_proj])
-        })
-    }
-
     /// The output projection `o_proj(attn)`.
     ///
     /// # Shapes
     /// - attn: `[B, n, N_H·hd]` → `[B, n, d]`
     pub fn output(&self, attn: Tensor<3>) -> Tensor<3> {
-        let Some(p) = self.packed(&attn) else {
-            return self.o_proj.forward(attn);
-        };
-        let (device, [b, n, _]) = (attn.device(), attn.dims());
-        let out = project_host(&self.o_proj, &p[3], &host_f32(attn), b * n);
-        rows_tensor(out, [b, n], &device)
+        self.o_proj.forward(attn)
     }
 
     /// Projects `x` to rotated queries `[B, n, N_H, hd]` and keys/values `[B, N_KV, n, hd]`.
@@ -278,26 +220,9 @@ impl Attention {
         sin: &Tensor<4>,
     ) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, n, _] = x.dims();
-        let (q, k, v) = match self.packed(&x) {
-            Some(p) => {
-                // The input goes to the host once for all three projections.
-                let device = x.device();
-                let x = host_f32(x);
-                let rows = |layer: &Linear, w| {
-                    rows_tensor(project_host(layer, w, &x, b * n), [b, n], &device)
-                };
-                (
-                    rows(&self.q_proj, &p[0]),
-                    rows(&self.k_proj, &p[1]),
-                    rows(&self.v_proj, &p[2]),
-                )
-            }
-            None => (
-                self.q_proj.forward(x.clone()),
-                self.k_proj.forward(x.clone()),
-                self.v_proj.forward(x),
-            ),
-        };
+        let q = self.q_proj.forward(x.clone());
+        let k = self.k_proj.forward(x.clone());
+        let v = self.v_proj.forward(x);
         let q = q.reshape([b, n, cfg.heads, cfg.head_dim]);
         let k = k.reshape([b, n, cfg.kv_heads, cfg.head_dim]);
         let v = v.reshape([b, n, cfg.kv_heads, cfg.head_dim]);
@@ -306,83 +231,6 @@ impl Attention {
         let k = apply_rope(k, cos, sin).swap_dims(1, 2);
         let v = v.swap_dims(1, 2);
         (q, k, v)
-    }
-
-    /// Scaled dot-product attention of `q` over `k`/`v` under `mask`: the output before
-    /// `o_proj`, and the probabilities of the query rows `keep` on the host
-    /// (`[B, N_H, keep.len(), n_k]`, row-major) when asked. Off autodiff this runs the host
-    /// kernel of `kernels.rs`; under autodiff, the same computation as burn's differentiable ops
-    /// ([`Attention::attend_explicit`]).
-    ///
-    /// # Shapes
-    /// - q: `[B, n_q, N_H, hd]`; k, v: `[B, N_KV, n_k, hd]`; mask: `n_q × n_k`
-    /// - returns `[B, n_q, N_H·hd]` and `B·N_H·keep.len()·n_k` values
-    pub fn attend(
-        q: Tensor<4>,
-        k: Tensor<4>,
-        v: Tensor<4>,
-        mask: &Mask,
-        cfg: &LlamaConfig,
-        keep: Option<Range<usize>>,
-    ) -> (Tensor<3>, Option<Vec<f32>>) {
-        if q.device().is_autodiff() {
-            let probs = keep.as_ref().map(|rows| {
-                let q_rows = q.clone().narrow(1, rows.start, rows.len());
-                let mask_rows = mask.tensor().clone().narrow(2, rows.start, rows.len());
-                host_f32(Self::probabilities(q_rows, &k, &mask_rows, cfg))
-            });
-            return (Self::attend_explicit(q, k, v, mask.tensor(), cfg), probs);
-        }
-        let n_k = k.dims()[2];
-        let mut probs = Vec::new();
-        let out = Self::attend_host(
-            q,
-            &host_f32(k),
-            &host_f32(v),
-            n_k,
-            mask,
-            cfg,
-            keep.clone(),
-            &mut probs,
-        );
-        (out, keep.map(|_| probs))
-    }
-
-    /// [`Attention::attend`] with the keys and values on the host, `[B, N_KV, n_k, hd]`
-    /// row-major, the kept rows' probabilities written into `probs` (a buffer that may be kept
-    /// across calls); always the host kernel (no gradient flows through it).
-    #[allow(clippy::too_many_arguments)]
-    pub fn attend_host(
-        q: Tensor<4>,
-        k: &[f32],
-        v: &[f32],
-        n_k: usize,
-        mask: &Mask,
-        cfg: &LlamaConfig,
-        keep: Option<Range<usize>>,
-        probs: &mut Vec<f32>,
-    ) -> Tensor<3> {
-        let device = q.device();
-        let [b, n_q, heads, hd] = q.dims();
-        // [B, n_q, N_H, hd] → [B, N_H, n_q, hd]
-        let q = host_f32(q.swap_dims(1, 2));
-        let out = kernels::attention_into(
-            &kernels::AttentionInput {
-                q: &q,
-                k,
-                v,
-                mask: &mask.host,
-                batch: b,
-                heads,
-                kv_heads: cfg.kv_heads,
-                n_q,
-                n_k,
-                hd,
-                keep,
-            },
-            probs,
-        );
-        Tensor::from_data(TensorData::new(out, [b, n_q, heads * hd]), &device)
     }
 
     /// [`Attention::attend`] as separate differentiable ops, grouping the query heads per
@@ -454,27 +302,10 @@ impl Attention {
 }
 
 impl Mlp {
-    /// `down(silu(gate(x)) ⊙ up(x))`; off autodiff the gate is one host pass
-    /// ([`kernels::swiglu`]).
+    /// `down(silu(gate(x)) ⊙ up(x))`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        if x.device().is_autodiff() {
-            let gate = self.gate_proj.forward(x.clone());
-            return self.down_proj.forward(silu(gate) * self.up_proj.forward(x));
-        }
-        let packed = self
-            .packed
-            .get(&[&self.gate_proj, &self.up_proj, &self.down_proj]);
-        // One trip to the host and back for the whole MLP.
-        let (device, [b, n, _]) = (x.device(), x.dims());
-        let x = host_f32(x);
-        let gate = project_host(&self.gate_proj, &packed[0], &x, b * n);
-        let up = project_host(&self.up_proj, &packed[1], &x, b * n);
-        let gated = kernels::swiglu(&gate, &up);
-        rows_tensor(
-            project_host(&self.down_proj, &packed[2], &gated, b * n),
-            [b, n],
-            &device,
-        )
+        let gate = self.gate_proj.forward(x.clone());
+        self.down_proj.forward(silu(gate) * self.up_proj.forward(x))
     }
 }
 
@@ -492,14 +323,12 @@ impl Llama {
                     k_proj: init.linear(d, kvd, config.attention_bias, device),
                     v_proj: init.linear(d, kvd, config.attention_bias, device),
                     o_proj: init.linear(qd, d, config.attention_bias, device),
-                    packed: Packed::default(),
                 },
                 post_attention_layernorm: init.norm(d, config.rms_eps, device),
                 mlp: Mlp {
                     gate_proj: init.linear(d, config.intermediate, config.mlp_bias, device),
                     up_proj: init.linear(d, config.intermediate, config.mlp_bias, device),
                     down_proj: init.linear(config.intermediate, d, config.mlp_bias, device),
-                    packed: Packed::default(),
                 },
             })
             .collect();
@@ -518,6 +347,7 @@ impl Llama {
             norm,
             config,
             rope: Rope::new(&config, device),
+            host: HostCache::default(),
         }
     }
 
@@ -529,6 +359,11 @@ impl Llama {
     /// The rotary tables.
     pub(crate) fn rope(&self) -> &Rope {
         &self.rope
+    }
+
+    /// The weights of the host forward, packed on first use (off autodiff only).
+    pub(crate) fn host(&self) -> &HostModel {
+        self.host.get(self)
     }
 
     /// The plain forward: every token at every layer, positions `0..n`, queries at or after
@@ -552,6 +387,44 @@ impl Llama {
         positions: &[usize],
         bidirectional_from: usize,
     ) -> Tensor<3> {
+        if embeds.device().is_autodiff() {
+            return self.forward_plain_ops(embeds, positions, bidirectional_from);
+        }
+        let device = embeds.device();
+        let [b, n, d] = embeds.dims();
+        let cfg = &self.config;
+        let host = self.host();
+        let mask = attention_mask(positions, positions, bidirectional_from);
+        let mut h = host_f32(embeds);
+        for l in 0..self.layers.len() {
+            let qkv = host.qkv(l, &h, b, positions);
+            let groups = b * cfg.kv_heads;
+            let attn = kernels::attention(&kernels::AttentionInput {
+                q: &qkv.q,
+                kt: &kernels::transpose_keys(&qkv.k, groups, n, cfg.head_dim),
+                vt: &kernels::transpose_keys(&qkv.v, groups, n, cfg.head_dim),
+                mask: &mask,
+                batch: b,
+                heads: cfg.heads,
+                kv_heads: cfg.kv_heads,
+                n_q: n,
+                n_k: n,
+                hd: cfg.head_dim,
+                keep: None,
+            });
+            host.finish(l, &mut h, &attn.out, b * n);
+        }
+        Tensor::from_data(TensorData::new(host.norm.forward(&h), [b, n, d]), &device)
+    }
+
+    /// [`Llama::forward_plain_at`] as burn's differentiable ops (what training runs; the tests
+    /// check the host forward against it).
+    pub(crate) fn forward_plain_ops(
+        &self,
+        embeds: Tensor<3>,
+        positions: &[usize],
+        bidirectional_from: usize,
+    ) -> Tensor<3> {
         let device = embeds.device();
         let pos = index_tensor(positions, &device);
         let (cos, sin) = self.rope.tables(&pos);
@@ -560,7 +433,7 @@ impl Llama {
         for layer in &self.layers {
             let x = layer.input_layernorm.forward(h.clone());
             let (q, k, v) = layer.self_attn.qkv(x, &self.config, &cos, &sin);
-            let (attn, _) = Attention::attend(q, k, v, &mask, &self.config, None);
+            let attn = Attention::attend_explicit(q, k, v, mask.tensor(), &self.config);
             h = h + layer.self_attn.output(attn);
             let x = layer.post_attention_layernorm.forward(h.clone());
             h = h + layer.mlp.forward(x);
@@ -590,26 +463,35 @@ mod tests {
         }
     }
 
-    /// The host kernels against burn's differentiable ops, with grouped heads and a mask whose
-    /// action rows see everything.
+    /// The host forward against burn's differentiable ops, with grouped heads, biases,
+    /// batch 2, positions with gaps and action rows that see everything; and the attention
+    /// kernel's kept rows against burn's probabilities.
     #[test]
-    fn host_kernels_match_burns_ops() {
+    fn host_forward_matches_burns_ops() {
         let device = Device::flex();
         let cfg = LlamaConfig {
             hidden: 48,
             intermediate: 40,
-            layers: 1,
+            layers: 2,
             heads: 6,
             kv_heads: 2,
             head_dim: 8,
             rms_eps: 1e-5,
             rope_theta: 10_000.0,
             max_positions: 64,
-            attention_bias: false,
-            mlp_bias: false,
+            attention_bias: true,
+            mlp_bias: true,
         };
-        let (n_q, n_k) = (13, 29);
+        let model = Llama::random(cfg, &mut Init::new(3), &device);
         let normal = Distribution::Normal(0.0, 1.0);
+        let positions: Vec<usize> = (0..40).filter(|p| p % 3 != 1).collect();
+        let n = positions.len();
+        let embeds = Tensor::<3>::random([2, n, cfg.hidden], normal, &device);
+        let got = model.forward_plain_at(embeds.clone(), &positions, 30);
+        let want = model.forward_plain_ops(embeds, &positions, 30);
+        close(host_f32(got), host_f32(want), "hidden states");
+
+        let (n_q, n_k) = (13, 29);
         let q = Tensor::<4>::random([2, n_q, cfg.heads, cfg.head_dim], normal, &device);
         let k = Tensor::<4>::random([2, cfg.kv_heads, n_k, cfg.head_dim], normal, &device);
         let v = Tensor::<4>::random([2, cfg.kv_heads, n_k, cfg.head_dim], normal, &device);
@@ -617,33 +499,27 @@ mod tests {
         let k_pos: Vec<usize> = (0..n_k).collect();
         let mask = Mask::new(&q_pos, &k_pos, n_k - 3, &device);
         let keep = 2..7;
-        let (out, probs) = Attention::attend(
-            q.clone(),
-            k.clone(),
-            v.clone(),
-            &mask,
-            &cfg,
-            Some(keep.clone()),
-        );
+        let q_host = host_f32(q.clone().swap_dims(1, 2));
+        let (k_host, v_host) = (host_f32(k.clone()), host_f32(v.clone()));
+        let groups = 2 * cfg.kv_heads;
+        let out = kernels::attention(&kernels::AttentionInput {
+            q: &q_host,
+            kt: &kernels::transpose_keys(&k_host, groups, n_k, cfg.head_dim),
+            vt: &kernels::transpose_keys(&v_host, groups, n_k, cfg.head_dim),
+            mask: &mask.host,
+            batch: 2,
+            heads: cfg.heads,
+            kv_heads: cfg.kv_heads,
+            n_q,
+            n_k,
+            hd: cfg.head_dim,
+            keep: Some(keep.clone()),
+        });
         let want = Attention::attend_explicit(q.clone(), k.clone(), v, mask.tensor(), &cfg);
-        close(host_f32(out), host_f32(want), "attention");
+        close(out.out, host_f32(want), "attention");
         let q_rows = q.narrow(1, keep.start, keep.len());
         let mask_rows = mask.tensor().clone().narrow(2, keep.start, keep.len());
         let want = Attention::probabilities(q_rows, &k, &mask_rows, &cfg);
-        close(probs.expect("kept rows"), host_f32(want), "probabilities");
-
-        let mut init = Init::new(3);
-        let mlp = Mlp {
-            gate_proj: init.linear(cfg.hidden, cfg.intermediate, false, &device),
-            up_proj: init.linear(cfg.hidden, cfg.intermediate, false, &device),
-            down_proj: init.linear(cfg.intermediate, cfg.hidden, false, &device),
-            packed: Packed::default(),
-        };
-        let x = Tensor::<3>::random([2, 5, cfg.hidden], normal, &device);
-        let gate = mlp.gate_proj.forward(x.clone());
-        let want = mlp
-            .down_proj
-            .forward(silu(gate) * mlp.up_proj.forward(x.clone()));
-        close(host_f32(mlp.forward(x)), host_f32(want), "mlp");
+        close(out.probs, host_f32(want), "probabilities");
     }
 }

@@ -10,7 +10,7 @@
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Tensor, TensorData};
 use ndarray::{Array2, Array3, ArrayView2};
 use tvcache_cache::{CacheLayout, CacheStore, EnforceReport};
 use tvcache_types::entropy::{sum_x_ln_x, vectorized};
@@ -20,10 +20,12 @@ use tvcache_types::{
 
 use crate::ModelError;
 use crate::flops::FlopCount;
-use crate::llama::{Attention, Llama, Mask, host_f32, index_tensor};
+use crate::host::gather;
+use crate::kernels;
+use crate::llama::{Llama, attention_mask};
 
-/// Per-layer keys and values of every visual token, post-RoPE, on the host (where the attention
-/// kernel reads them): `[N_KV, L_v, hd]` row-major each.
+/// Per-layer keys and values of every visual token, post-RoPE, on the host, transposed as the
+/// attention kernel reads them: `[N_KV, hd, L_v]` row-major each.
 #[derive(Debug, Clone)]
 pub struct KvStorage {
     keys: Vec<Vec<f32>>,
@@ -106,9 +108,10 @@ struct Rows {
     computed: Vec<usize>,
     /// Visual tokens present as keys (computed or reused), ascending.
     keyed: Vec<usize>,
-    cos: Tensor<4>,
-    sin: Tensor<4>,
-    mask: Mask,
+    /// Sequence positions of the query rows: BOS, the computed visual tokens, the tail.
+    q_pos: Vec<usize>,
+    /// `[n_q, n_k]`, `true` where the query may not see the key (`llama::attention_mask`).
+    mask: Vec<bool>,
 }
 
 impl Llama {
@@ -193,12 +196,14 @@ impl Llama {
         let tail = layout.text + layout.proprio + layout.action;
         let tail_start = layout.text_range().start;
         let mut rows: Option<Rows> = None;
-        let mut h: Tensor<3> = embeds.unsqueeze();
+        // The hidden state on the host, `[rows, d]`: BOS, the computed visual rows, the tail.
+        let mut h = host(embeds, "input embeddings")?;
+        let host_model = self.host();
         let mut capture_time = Duration::ZERO;
 
-        for (l, layer) in self.layers.iter().enumerate() {
+        for l in 0..cfg.layers {
             if plan.changes_at(l) {
-                let next = self.rows_at(plan, l, layout, &device);
+                let next = self.rows_at(plan, l, layout);
                 // Keep the BOS rows, the still-computed visual rows, and the tail.
                 let previous: Vec<usize> = match &rows {
                     Some(r) => r
@@ -210,7 +215,7 @@ impl Llama {
                 };
                 let keep = gather_rows(&previous, &next.computed, layout, rows.is_none(), tail);
                 if let Some(keep) = keep {
-                    h = h.select(1, index_tensor(&keep, &device));
+                    h = gather(&h, d, &keep);
                 }
                 rows = Some(next);
             }
@@ -225,17 +230,14 @@ impl Llama {
             let n_q = layout.bos + n_c + tail;
             let n_k = layout.bos + n_keyed + tail;
 
-            let x = layer.input_layernorm.forward(h.clone());
-            let (q, k, v) = layer.self_attn.qkv(x, &cfg, &r.cos, &r.sin);
+            let fresh = host_model.qkv(l, &h, 1, &r.q_pos);
             let qd = cfg.heads * cfg.head_dim;
             let kvd = cfg.kv_heads * cfg.head_dim;
             flops.matmul(Some(l), 1, n_q, d, qd);
             flops.matmul(Some(l), 2, n_q, d, kvd);
 
             // Fresh visual K/V overwrite the cache; the keys are BOS, every keyed visual token
-            // from the cache, and the tail. The cache lives on the host, where the attention
-            // kernel reads it.
-            let (fresh_k, fresh_v) = (host_f32(k), host_f32(v));
+            // from the cache, and the tail.
             let storage = cache.storage_mut();
             let shape = KvShape {
                 kv_heads: cfg.kv_heads,
@@ -245,36 +247,43 @@ impl Llama {
                 computed: n_c,
                 tail,
             };
-            shape.write(&mut storage.keys[l], &fresh_k, &r.computed);
-            shape.write(&mut storage.values[l], &fresh_v, &r.computed);
-            let keys = shape.assemble(&fresh_k, &storage.keys[l], &r.keyed);
-            let values = shape.assemble(&fresh_v, &storage.values[l], &r.keyed);
+            shape.write(&mut storage.keys[l], &fresh.k, &r.computed);
+            shape.write(&mut storage.values[l], &fresh.v, &r.computed);
+            let keys = shape.assemble(&fresh.k, &storage.keys[l], &r.keyed);
+            let values = shape.assemble(&fresh.v, &storage.values[l], &r.keyed);
 
-            // The probabilities of only the query rows the probe reads.
+            // The probabilities of only the query rows the probe reads; VLA-Cache's entropy of
+            // every row is summed inside the kernel instead.
             let request = probe.request(l);
-            let keep = request
-                .probabilities()
+            let keep = (request.per_head || request.head_mean || request.action_mean)
                 .then(|| capture_rows(request, layout, n_c));
-            let hidden_in = request.hidden_states.then(|| h.clone());
-            let attn = Attention::attend_host(
-                q,
-                &keys,
-                &values,
+            let hidden_in = request.hidden_states.then(|| rows_array(h.clone(), n_q, d));
+            let input = kernels::AttentionInput {
+                q: &fresh.q,
+                kt: &keys,
+                vt: &values,
+                mask: &r.mask,
+                batch: 1,
+                heads: cfg.heads,
+                kv_heads: cfg.kv_heads,
+                n_q,
                 n_k,
-                &r.mask,
-                &cfg,
-                keep.clone(),
-                &mut storage.probs,
-            );
+                hd: cfg.head_dim,
+                keep: keep.clone(),
+            };
+            let (attn, row_sums) = if request.full_entropy {
+                let got = kernels::attention_with_entropy(&input, &mut storage.probs);
+                // The kernel's head averaging and sums, as wall time: their CPU time over the
+                // threads that shared them.
+                let threads = rayon::current_num_threads().max(1) as u32;
+                capture_time += got.entropy_cpu / threads;
+                (got.out, Some(got.mean_x_ln_x))
+            } else {
+                (kernels::attention_into(&input, &mut storage.probs), None)
+            };
             flops.matmul(Some(l), 2 * cfg.heads, n_q, cfg.head_dim, n_k);
-            let attn_out = layer.self_attn.output(attn);
-            let attn_visual = request
-                .attention_output
-                .then(|| attn_out.clone().narrow(1, layout.bos, n_c));
-            h = h + attn_out;
+            let attn_out = host_model.finish(l, &mut h, &attn, n_q);
             flops.matmul(Some(l), 1, n_q, qd, d);
-            let x = layer.post_attention_layernorm.forward(h.clone());
-            h = h + layer.mlp.forward(x);
             flops.matmul(Some(l), 3, n_q, d, cfg.intermediate);
             flops.formulas(l, n_q, n_k, d, cfg.intermediate);
 
@@ -292,17 +301,21 @@ impl Llama {
                     )?,
                     None => LayerAttention::default(),
                 };
-                if let Some(rows) = attn_visual {
-                    let rows = host_rows(rows, "attention output")?;
-                    captured.attention_output =
-                        Some(spread(rows.view(), &r.computed, layout.visual));
+                if let Some(sums) = &row_sums {
+                    captured.full_entropy = Some(entropy_of_rows(sums));
+                }
+                if request.attention_output {
+                    let visual = &attn_out[layout.bos * d..(layout.bos + n_c) * d];
+                    let visual =
+                        ArrayView2::from_shape((n_c, d), visual).expect("n_c rows of d values");
+                    captured.attention_output = Some(spread(visual, &r.computed, layout.visual));
                 }
                 if let Some(before) = hidden_in {
-                    let after = host_rows(h.clone(), "hidden states")?;
+                    let after = rows_array(h.clone(), n_q, d);
                     let visual =
                         after.slice_axis(ndarray::Axis(0), (layout.bos..layout.bos + n_c).into());
                     captured.visual_hidden = Some(spread(visual, &r.computed, layout.visual));
-                    captured.hidden_in = Some(host_rows(before, "hidden states")?);
+                    captured.hidden_in = Some(before);
                     captured.hidden_out = Some(after);
                 }
                 capture_time += start.elapsed();
@@ -318,7 +331,11 @@ impl Llama {
         let mut positions: Vec<usize> = layout.bos_range().collect();
         positions.extend(r.computed.iter().map(|&j| layout.visual_position(j)));
         positions.extend(tail_start..layout.len());
-        let hidden: Tensor<2> = self.norm.forward(h).squeeze_dim(0);
+        let n_out = h.len() / d;
+        let hidden = Tensor::from_data(
+            TensorData::new(host_model.norm.forward(&h), [n_out, d]),
+            &device,
+        );
         Ok(PlannedOutput {
             hidden,
             positions,
@@ -402,7 +419,7 @@ impl Llama {
     }
 
     /// Everything that depends on which tokens are computed and keyed at layer `l`.
-    fn rows_at(&self, plan: &Plan, l: usize, layout: &TokenLayout, device: &Device) -> Rows {
+    fn rows_at(&self, plan: &Plan, l: usize, layout: &TokenLayout) -> Rows {
         let n = layout.visual;
         let mut computed = Vec::with_capacity(n);
         let mut keyed = Vec::with_capacity(n);
@@ -425,13 +442,11 @@ impl Llama {
             p
         };
         let (q_pos, k_pos) = (with(&computed), with(&keyed));
-        let (cos, sin) = self.rope().tables(&index_tensor(&q_pos, device));
-        let mask = Mask::new(&q_pos, &k_pos, layout.action_range().start, device);
+        let mask = attention_mask(&q_pos, &k_pos, layout.action_range().start);
         Rows {
             computed,
             keyed,
-            cos,
-            sin,
+            q_pos,
             mask,
         }
     }
@@ -496,51 +511,68 @@ impl KvShape {
     /// Writes the fresh rows of the `computed` visual tokens into the cache slot.
     ///
     /// # Shapes
-    /// - slot: `[N_KV, L_v, hd]`; fresh: `[N_KV, fresh, hd]`
+    /// - slot: `[N_KV, hd, L_v]`; fresh: `[N_KV, fresh, hd]`
     fn write(&self, slot: &mut [f32], fresh: &[f32], computed: &[usize]) {
-        let (hd, rows) = (self.hd, self.fresh());
+        let (hd, rows, n) = (self.hd, self.fresh(), self.visual);
         for h in 0..self.kv_heads {
+            let slot = &mut slot[h * hd * n..(h + 1) * hd * n];
             for (c, &j) in computed.iter().enumerate() {
-                let src = (h * rows + self.bos + c) * hd;
-                let dst = (h * self.visual + j) * hd;
-                slot[dst..dst + hd].copy_from_slice(&fresh[src..src + hd]);
+                let src = &fresh[(h * rows + self.bos + c) * hd..][..hd];
+                for (d, &x) in src.iter().enumerate() {
+                    slot[d * n + j] = x;
+                }
             }
         }
     }
 
-    /// The layer's keys (or values): the fresh BOS rows, the `keyed` visual tokens from the
-    /// slot (which already holds this step's computed ones), the fresh tail.
+    /// The layer's keys (or values) transposed for the attention kernel: columns for the fresh
+    /// BOS rows, the `keyed` visual tokens from the slot (which already holds this step's
+    /// computed ones), the fresh tail, zero beyond.
     ///
     /// # Shapes
-    /// - fresh: `[N_KV, fresh, hd]`; slot: `[N_KV, L_v, hd]` → `[N_KV, bos + keyed + tail, hd]`
+    /// - fresh: `[N_KV, fresh, hd]`; slot: `[N_KV, hd, L_v]`
+    ///   → `[N_KV, hd, padded_keys(bos + keyed + tail)]`
     fn assemble(&self, fresh: &[f32], slot: &[f32], keyed: &[usize]) -> Vec<f32> {
-        let (hd, rows) = (self.hd, self.fresh());
+        let (hd, rows, n) = (self.hd, self.fresh(), self.visual);
         let n_k = self.bos + keyed.len() + self.tail;
-        let mut out = Vec::with_capacity(self.kv_heads * n_k * hd);
+        let n_kp = kernels::padded_keys(n_k);
+        let every = keyed.len() == n;
+        let mut out = vec![0.0f32; self.kv_heads * hd * n_kp];
         for h in 0..self.kv_heads {
-            let at = h * rows * hd;
-            out.extend_from_slice(&fresh[at..at + self.bos * hd]);
-            for &j in keyed {
-                let at = (h * self.visual + j) * hd;
-                out.extend_from_slice(&slot[at..at + hd]);
+            let fresh = &fresh[h * rows * hd..(h + 1) * rows * hd];
+            let tail = &fresh[(self.bos + self.computed) * hd..];
+            for d in 0..hd {
+                let col = &mut out[(h * hd + d) * n_kp..][..n_k];
+                let from = &slot[(h * hd + d) * n..][..n];
+                for b in 0..self.bos {
+                    col[b] = fresh[b * hd + d];
+                }
+                let visual = &mut col[self.bos..self.bos + keyed.len()];
+                if every {
+                    visual.copy_from_slice(from);
+                } else {
+                    for (x, &j) in visual.iter_mut().zip(keyed) {
+                        *x = from[j];
+                    }
+                }
+                let col = &mut col[self.bos + keyed.len()..];
+                for t in 0..self.tail {
+                    col[t] = tail[t * hd + d];
+                }
             }
-            let tail = at + (self.bos + self.computed) * hd;
-            out.extend_from_slice(&fresh[tail..tail + self.tail * hd]);
         }
         out
     }
 }
 
-/// The query rows whose attention `request` reads, in the layer's query order (BOS, `n_c`
+/// The query rows whose probabilities `request` reads, in the layer's query order (BOS, `n_c`
 /// computed visual rows, text, proprio, action): the text rows for the per-head block and the
-/// head mean, the action rows for the action mean, every row for the full entropy.
+/// head mean, the action rows for the action mean (the full entropy's sums over every row come
+/// from the kernel, [`kernels::attention_with_entropy`]).
 fn capture_rows(request: CaptureRequest, layout: &TokenLayout, n_c: usize) -> Range<usize> {
     let text = layout.bos + n_c;
     let action = text + layout.text + layout.proprio;
     let end = action + layout.action;
-    if request.full_entropy {
-        return 0..end;
-    }
     let start = if request.per_head || request.head_mean {
         text
     } else {
@@ -616,9 +648,6 @@ fn capture(
     if request.action_mean {
         captured.action_mean = Some(head_mean(action_row, layout.action));
     }
-    if request.full_entropy {
-        captured.full_entropy = Some(full_attention_entropy(probs, heads, rows, n_k));
-    }
     Ok(captured)
 }
 
@@ -627,34 +656,48 @@ fn capture(
 /// `E = −(1/n_q) Σ_q Σ_k p̄_qk ln p̄_qk` with `p̄ = mean_heads(softmax)`. Rows already sum to one;
 /// zero entries contribute nothing (VLA-Cache adds 1e-10 inside the logarithm to the same end).
 ///
+/// The planned forward takes the same rows' sums from the attention kernel
+/// ([`kernels::attention_with_entropy`], the same bits), without keeping the probabilities.
+///
 /// # Shapes
 /// - probs: `[N_H, n_q, n_k]`, every query row of the layer → one number
 pub fn full_attention_entropy(probs: &[f32], heads: usize, rows: usize, keys: usize) -> f32 {
-    if rows == 0 || heads == 0 {
+    if heads == 0 {
         return 0.0;
     }
     let mut mean = vec![0.0f32; keys];
-    let mut total = 0.0f64;
-    vectorized(
+    let sums: Vec<f64> = vectorized(
         #[inline(always)]
         || {
-            for q in 0..rows {
-                let at = q * keys;
-                mean.copy_from_slice(&probs[at..at + keys]);
-                for h in 1..heads {
-                    let at = (h * rows + q) * keys;
-                    for (m, &p) in mean.iter_mut().zip(&probs[at..at + keys]) {
-                        *m += p;
+            (0..rows)
+                .map(|q| {
+                    let at = q * keys;
+                    mean.copy_from_slice(&probs[at..at + keys]);
+                    for h in 1..heads {
+                        let at = (h * rows + q) * keys;
+                        for (m, &p) in mean.iter_mut().zip(&probs[at..at + keys]) {
+                            *m += p;
+                        }
                     }
-                }
-                for m in mean.iter_mut() {
-                    *m /= heads as f32;
-                }
-                total -= f64::from(sum_x_ln_x(&mean));
-            }
+                    for m in mean.iter_mut() {
+                        *m /= heads as f32;
+                    }
+                    f64::from(sum_x_ln_x(&mean))
+                })
+                .collect()
         },
     );
-    (total / rows as f64) as f32
+    entropy_of_rows(&sums)
+}
+
+/// [`full_attention_entropy`] from its rows' `Σ_k p̄_qk ln p̄_qk` (in row order): minus their
+/// mean.
+fn entropy_of_rows(sums: &[f64]) -> f32 {
+    if sums.is_empty() {
+        return 0.0;
+    }
+    let total = sums.iter().fold(0.0f64, |t, &x| t - x);
+    (total / sums.len() as f64) as f32
 }
 
 /// A tensor's values on the host, as `f32`; `what` names it in the error.
@@ -676,15 +719,9 @@ fn text_vision_qk(
     })
 }
 
-/// The rows of a `[1, n, d]` tensor on the host, `[n, d]`.
-fn host_rows(t: Tensor<3>, what: &'static str) -> Result<Array2<f32>, ModelError> {
-    let [_, n, d] = t.dims();
-    let values = host(t, what)?;
-    Array2::from_shape_vec((n, d), values).map_err(|_| ModelError::Shape {
-        what,
-        got: "a wrong number of values".into(),
-        expected: format!("{n} rows of {d}"),
-    })
+/// Host rows `[n, d]` as an array.
+fn rows_array(values: Vec<f32>, n: usize, d: usize) -> Array2<f32> {
+    Array2::from_shape_vec((n, d), values).expect("n rows of d values")
 }
 
 /// `[L_v, d]` with row `tokens[i]` = `rows[i]` and zeros elsewhere: computed visual rows
@@ -712,11 +749,12 @@ pub(crate) fn host<const D: usize>(
 
 #[cfg(test)]
 mod tests {
-    use burn::tensor::Distribution;
+    use burn::tensor::{Device, Distribution};
 
     use super::*;
     use crate::config::LlamaConfig;
     use crate::init::Init;
+    use crate::llama::host_f32;
 
     /// A plan that skips every layer passes the embeddings straight to the final norm and
     /// executes no layer FLOPs; skipping one layer removes exactly its FLOPs.
@@ -761,7 +799,9 @@ mod tests {
             .norm
             .forward(embeds.clone().unsqueeze::<3>())
             .squeeze_dim::<2>(0);
-        assert_eq!(host_f32(out.hidden), host_f32(want));
+        for (got, want) in host_f32(out.hidden).iter().zip(host_f32(want)) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
         assert_eq!(out.flops.total(), 0);
         let full = run(&mut Plan::compute_all(3, 4)).flops;
         let mut one = Plan::compute_all(3, 4);

@@ -13,7 +13,7 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::ModelError;
 use crate::config::{HfLlamaConfig, LlamaConfig};
-use crate::llama::{Attention, DecoderLayer, Llama, Mlp, Packed};
+use crate::llama::{Attention, DecoderLayer, Llama, Mlp};
 use crate::nn::{linear_from, norm_from};
 use crate::planned::host;
 
@@ -202,14 +202,12 @@ pub fn load_llama_tensors(
                 k_proj: linear(format!("{p}.self_attn.k_proj"), d, kvd, ab)?,
                 v_proj: linear(format!("{p}.self_attn.v_proj"), d, kvd, ab)?,
                 o_proj: linear(format!("{p}.self_attn.o_proj"), qd, d, ab)?,
-                packed: Packed::default(),
             },
             post_attention_layernorm: norm(format!("{p}.post_attention_layernorm"))?,
             mlp: Mlp {
                 gate_proj: linear(format!("{p}.mlp.gate_proj"), d, cfg.intermediate, mb)?,
                 up_proj: linear(format!("{p}.mlp.up_proj"), d, cfg.intermediate, mb)?,
                 down_proj: linear(format!("{p}.mlp.down_proj"), cfg.intermediate, d, mb)?,
-                packed: Packed::default(),
             },
         });
     }

@@ -20,6 +20,8 @@ use tvcache_types::{Frame, Retention};
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> Result<(), Box<dyn Error>> {
+    // And should step it from a thread of rayon's pool (`tvcache_model::join_thread_pool`).
+    tvcache_model::join_thread_pool();
     let mut args = std::env::args().skip(1);
     let model_dir = PathBuf::from(args.next().unwrap_or_else(|| "fixtures/model".into()));
     let episode_dir = PathBuf::from(

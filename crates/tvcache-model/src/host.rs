@@ -1,0 +1,348 @@
+//! The inference forward on the host: every decoder layer as plain loops over `f32` rows, from
+//! the hidden state in to the hidden state out, with no burn op in between.
+//!
+//! Off autodiff, a forward (plain or planned) copies its input embeddings to the host once,
+//! runs every layer here, and hands the final-norm rows back as one tensor. The pieces:
+//! - [`rms_norm`]: burn's `RmsNorm` (`x / √(mean(x²) + ε) · γ`), the mean in [`LANES`] fixed
+//!   partial sums;
+//! - Q, K and V as one projection against one packed `[d, N_H·hd + 2·N_KV·hd]` weight, then
+//!   RoPE in HF's half-split layout (`x·cos + rotate_half(x)·sin`, rounded as burn's separate
+//!   multiplies and add round it), written straight into the head-major layout the attention
+//!   kernel and the KV cache read;
+//! - the attention kernel of `kernels.rs`;
+//! - the output projection and the residual add;
+//! - gate and up as one projection against one packed `[d, 2m]` weight, the SwiGLU gate
+//!   ([`kernels::swiglu`]) and the down projection, and the residual add.
+//!
+//! A fused projection computes exactly the outputs of the separate ones (every output is one
+//! fused multiply-add chain over `k` in order, [`kernels::matmul`]), so fusing changes no bit.
+//! No result depends on the CPU's vector width. Training differentiates burn's ops instead
+//! (`llama.rs`); `llama::tests` checks the two agree.
+
+use std::sync::OnceLock;
+
+use burn::nn::{Linear, RmsNorm};
+
+use crate::config::LlamaConfig;
+use crate::kernels::{self, PackedWeight};
+use crate::llama::{DecoderLayer, Llama, host_f32};
+use tvcache_types::entropy::{LANES, vectorized};
+
+/// A model's weights for the host forward, made on first use off autodiff. A clone is empty
+/// (burn clones skipped fields when it maps a module to a new record or device), so a packed
+/// copy never outlives the weights it was made from.
+#[derive(Debug, Default)]
+pub(crate) struct HostCache(OnceLock<HostModel>);
+
+impl Clone for HostCache {
+    fn clone(&self) -> Self {
+        HostCache::default()
+    }
+}
+
+impl HostCache {
+    /// The host weights of `model`, packed on the first call.
+    pub(crate) fn get(&self, model: &Llama) -> &HostModel {
+        self.0.get_or_init(|| HostModel::new(model))
+    }
+}
+
+/// An RMSNorm's weight and ε on the host.
+#[derive(Debug, Clone)]
+pub(crate) struct Norm {
+    gamma: Vec<f32>,
+    eps: f32,
+}
+
+impl Norm {
+    fn new(norm: &RmsNorm) -> Self {
+        Norm {
+            gamma: host_f32(norm.gamma.val()),
+            eps: norm.epsilon as f32,
+        }
+    }
+
+    /// The normed rows of `x` (`[rows, d]`).
+    pub(crate) fn forward(&self, x: &[f32]) -> Vec<f32> {
+        rms_norm(x, &self.gamma, self.eps)
+    }
+}
+
+/// A projection's packed weight and bias.
+#[derive(Debug, Clone)]
+struct Projection {
+    weight: PackedWeight,
+    bias: Option<Vec<f32>>,
+}
+
+impl Projection {
+    /// The linear layers' weights side by side (`[d, m₁ + m₂ + …]`), one bias for all of them
+    /// (zeros for a layer without one) if any has one.
+    fn fused(layers: &[&Linear]) -> Self {
+        let d = layers[0].weight.dims()[0];
+        let widths: Vec<usize> = layers.iter().map(|l| l.weight.dims()[1]).collect();
+        let m: usize = widths.iter().sum();
+        let mut w = vec![0.0f32; d * m];
+        let mut bias = layers.iter().any(|l| l.bias.is_some()).then(Vec::new);
+        let mut at = 0;
+        for (layer, &width) in layers.iter().zip(&widths) {
+            let values = host_f32(layer.weight.val());
+            for k in 0..d {
+                w[k * m + at..k * m + at + width]
+                    .copy_from_slice(&values[k * width..(k + 1) * width]);
+            }
+            if let Some(bias) = &mut bias {
+                match &layer.bias {
+                    Some(b) => bias.extend(host_f32(b.val())),
+                    None => bias.extend(std::iter::repeat_n(0.0, width)),
+                }
+            }
+            at += width;
+        }
+        Projection {
+            weight: PackedWeight::new(&w, d, m),
+            bias,
+        }
+    }
+
+    /// `x·W + b` for `rows` rows, the bias added after the product as burn's `linear` adds it.
+    fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut out = kernels::matmul(x, rows, &self.weight);
+        if let Some(bias) = &self.bias {
+            for row in out.chunks_exact_mut(self.weight.cols()) {
+                for (o, &b) in row.iter_mut().zip(bias) {
+                    *o += b;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One decoder layer on the host.
+#[derive(Debug, Clone)]
+pub(crate) struct HostLayer {
+    input_norm: Norm,
+    post_norm: Norm,
+    /// `[d, N_H·hd + 2·N_KV·hd]`: Q, K, V side by side.
+    qkv: Projection,
+    /// `[N_H·hd, d]`.
+    o: Projection,
+    /// `[d, 2m]`: gate, up side by side.
+    gate_up: Projection,
+    /// `[m, d]`.
+    down: Projection,
+}
+
+/// The rotary tables on the host: `cos/sin[p·hd + i]` for positions `p < max_positions`
+/// (the same values as `llama::Rope`).
+#[derive(Debug, Clone)]
+struct RopeTables {
+    cos: Vec<f32>,
+    sin: Vec<f32>,
+}
+
+/// Every layer, the final norm and the rotary tables on the host.
+#[derive(Debug, Clone)]
+pub(crate) struct HostModel {
+    pub(crate) layers: Vec<HostLayer>,
+    pub(crate) norm: Norm,
+    rope: RopeTables,
+    config: LlamaConfig,
+}
+
+/// A layer's queries, keys and values in the attention kernel's layout.
+pub(crate) struct Qkv {
+    /// `[B, N_H, n, hd]`, rotated.
+    pub(crate) q: Vec<f32>,
+    /// `[B, N_KV, n, hd]`, rotated.
+    pub(crate) k: Vec<f32>,
+    /// `[B, N_KV, n, hd]`.
+    pub(crate) v: Vec<f32>,
+}
+
+impl HostModel {
+    fn new(model: &Llama) -> Self {
+        let config = *model.config();
+        let layers = model
+            .layers
+            .iter()
+            .map(|layer: &DecoderLayer| HostLayer {
+                input_norm: Norm::new(&layer.input_layernorm),
+                post_norm: Norm::new(&layer.post_attention_layernorm),
+                qkv: Projection::fused(&[
+                    &layer.self_attn.q_proj,
+                    &layer.self_attn.k_proj,
+                    &layer.self_attn.v_proj,
+                ]),
+                o: Projection::fused(&[&layer.self_attn.o_proj]),
+                gate_up: Projection::fused(&[&layer.mlp.gate_proj, &layer.mlp.up_proj]),
+                down: Projection::fused(&[&layer.mlp.down_proj]),
+            })
+            .collect();
+        let (cos, sin) = model.rope().host_tables();
+        HostModel {
+            layers,
+            norm: Norm::new(&model.norm),
+            rope: RopeTables { cos, sin },
+            config,
+        }
+    }
+
+    /// Layer `l`'s normed input projected to Q, K, V, rotated at `positions` (the positions of
+    /// the `n` rows of each of the `batch` sequences in `h`).
+    ///
+    /// # Shapes
+    /// - h: `[B·n, d]` → q `[B, N_H, n, hd]`, k and v `[B, N_KV, n, hd]`
+    pub(crate) fn qkv(&self, l: usize, h: &[f32], batch: usize, positions: &[usize]) -> Qkv {
+        let cfg = &self.config;
+        let (heads, kv, hd) = (cfg.heads, cfg.kv_heads, cfg.head_dim);
+        let n = positions.len();
+        let x = self.layers[l].input_norm.forward(h);
+        let rows = self.layers[l].qkv.forward(&x, batch * n);
+        let width = (heads + 2 * kv) * hd;
+        let mut q = vec![0.0f32; batch * heads * n * hd];
+        let mut k = vec![0.0f32; batch * kv * n * hd];
+        let mut v = vec![0.0f32; batch * kv * n * hd];
+        for b in 0..batch {
+            for (i, &p) in positions.iter().enumerate() {
+                let row = &rows[(b * n + i) * width..][..width];
+                let cos = &self.rope.cos[p * hd..][..hd];
+                let sin = &self.rope.sin[p * hd..][..hd];
+                for h in 0..heads {
+                    let dst = ((b * heads + h) * n + i) * hd;
+                    rope(&row[h * hd..][..hd], cos, sin, &mut q[dst..dst + hd]);
+                }
+                for g in 0..kv {
+                    let dst = ((b * kv + g) * n + i) * hd;
+                    rope(
+                        &row[(heads + g) * hd..][..hd],
+                        cos,
+                        sin,
+                        &mut k[dst..dst + hd],
+                    );
+                    v[dst..dst + hd].copy_from_slice(&row[(heads + kv + g) * hd..][..hd]);
+                }
+            }
+        }
+        Qkv { q, k, v }
+    }
+
+    /// The rest of layer `l` after attention: `h += o_proj(attn)`, then
+    /// `h += down(silu(gate(x)) ⊙ up(x))` with `x` the post-attention norm of `h`. Returns the
+    /// attention sub-layer's output `o_proj(attn)`.
+    ///
+    /// # Shapes
+    /// - h: `[rows, d]`, attn: `[rows, N_H·hd]` → `[rows, d]`
+    pub(crate) fn finish(&self, l: usize, h: &mut [f32], attn: &[f32], rows: usize) -> Vec<f32> {
+        let layer = &self.layers[l];
+        let m = self.config.intermediate;
+        let attn_out = layer.o.forward(attn, rows);
+        add_assign(h, &attn_out);
+        let x = layer.post_norm.forward(h);
+        let gate_up = layer.gate_up.forward(&x, rows);
+        let gated = swiglu_rows(&gate_up, m);
+        let down = layer.down.forward(&gated, rows);
+        add_assign(h, &down);
+        attn_out
+    }
+}
+
+/// HF's `apply_rotary_pos_emb` on one head's row: `x·cos + rotate_half(x)·sin` with
+/// `rotate_half([x₁, x₂]) = [−x₂, x₁]`, each product and the sum rounded separately (as
+/// burn's element-wise ops round them, so the two give the same bits).
+#[inline(always)]
+fn rope(x: &[f32], cos: &[f32], sin: &[f32], out: &mut [f32]) {
+    let half = x.len() / 2;
+    for i in 0..half {
+        out[i] = x[i] * cos[i] + (-x[i + half]) * sin[i];
+        out[i + half] = x[i + half] * cos[i + half] + x[i] * sin[i + half];
+    }
+}
+
+/// `a += b`, element by element.
+fn add_assign(a: &mut [f32], b: &[f32]) {
+    debug_assert_eq!(a.len(), b.len());
+    for (x, &y) in a.iter_mut().zip(b) {
+        *x += y;
+    }
+}
+
+/// The SwiGLU gate of rows holding gate and up side by side (`[rows, 2m]` → `[rows, m]`).
+fn swiglu_rows(gate_up: &[f32], m: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(gate_up.len() / 2);
+    for row in gate_up.chunks_exact(2 * m) {
+        out.extend(kernels::swiglu(&row[..m], &row[m..]));
+    }
+    out
+}
+
+/// burn's RMSNorm on every `d = γ.len()` row of `x`: `x / √(mean(x²) + ε) · γ`, the sum of
+/// squares in [`LANES`] partial sums (element `j` into sum `j mod LANES`, each a chain of fused
+/// multiply-adds) added in order, so the result is the same at every vector width.
+pub(crate) fn rms_norm(x: &[f32], gamma: &[f32], eps: f32) -> Vec<f32> {
+    let d = gamma.len();
+    let mut out = vec![0.0f32; x.len()];
+    vectorized(
+        #[inline(always)]
+        || {
+            for (row, o) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+                let mut acc = [0.0f32; LANES];
+                for chunk in row.chunks(LANES) {
+                    for (a, &v) in acc.iter_mut().zip(chunk) {
+                        *a = v.mul_add(v, *a);
+                    }
+                }
+                let mean = acc.iter().fold(0.0f32, |s, &a| s + a) / d as f32;
+                let rms = (mean + eps).sqrt();
+                for ((o, &v), &g) in o.iter_mut().zip(row).zip(gamma) {
+                    *o = v / rms * g;
+                }
+            }
+        },
+    );
+    out
+}
+
+/// Rows `keep` of `x` (`[rows, d]`), in order.
+pub(crate) fn gather(x: &[f32], d: usize, keep: &[usize]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(keep.len() * d);
+    for &r in keep {
+        out.extend_from_slice(&x[r * d..(r + 1) * d]);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rms_norm_is_the_definition() {
+        let d = 37;
+        let x: Vec<f32> = (0..2 * d).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let gamma: Vec<f32> = (0..d).map(|i| 0.5 + i as f32 * 0.01).collect();
+        let got = rms_norm(&x, &gamma, 1e-5);
+        for (r, row) in x.chunks(d).enumerate() {
+            let ms: f64 = row.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / d as f64;
+            for j in 0..d {
+                let want = row[j] as f64 / (ms + 1e-5).sqrt() * gamma[j] as f64;
+                let g = got[r * d + j] as f64;
+                assert!(
+                    (g - want).abs() < 1e-5 * want.abs().max(1.0),
+                    "{g} vs {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn rope_rotates_the_halves() {
+        let x = [1.0f32, 2.0, 3.0, 4.0];
+        let (cos, sin) = ([0.5f32, 0.25, 0.5, 0.25], [2.0f32, 4.0, 2.0, 4.0]);
+        let mut out = [0.0f32; 4];
+        rope(&x, &cos, &sin, &mut out);
+        // [x₁, x₂]·cos + [−x₂, x₁]·sin with x₁ = [1, 2], x₂ = [3, 4]
+        assert_eq!(out, [0.5 - 6.0, 0.5 - 16.0, 1.5 + 2.0, 1.0 + 8.0]);
+    }
+}
