@@ -52,9 +52,6 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    // This thread works in rayon's pool, so the forward's parallel regions are joins rather
-    // than hand-offs to a pool thread (`tvcache_model::join_thread_pool`).
-    tvcache_model::join_thread_pool();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
@@ -63,6 +60,13 @@ fn main() -> ExitCode {
             return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
         }
     };
+    // A command that computes on this thread works in rayon's pool, so the forward's parallel
+    // regions are joins rather than hand-offs to a pool thread
+    // (`tvcache_model::join_thread_pool`). The server computes on its connections' threads and
+    // waits here, so it leaves every pool thread to them.
+    if !matches!(cli.command, Command::Serve(_)) {
+        tvcache_model::join_thread_pool();
+    }
     let result = match cli.command {
         Command::Backbone(cmd) => backbone::run(cmd),
         Command::Flops(args) => flops::run(&args),

@@ -148,7 +148,29 @@ enum Width {
     Baseline,
 }
 
-fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> Vec<f32> {
+/// What both attention kernels derive from their input, checked.
+struct Prepared {
+    batch: usize,
+    heads: usize,
+    kv_heads: usize,
+    n_q: usize,
+    n_k: usize,
+    hd: usize,
+    /// The kept query rows (empty for none).
+    keep: Range<usize>,
+    /// Query heads per key/value head.
+    group: usize,
+    /// Keys padded ([`padded_keys`]); padded keys are masked and their keys and values zero.
+    n_kp: usize,
+    /// [`additive_mask`].
+    mask: Vec<f32>,
+    /// Values of one key/value head's transposed keys: `hd · n_kp`.
+    block: usize,
+    /// `1/√hd`.
+    scale: f32,
+}
+
+fn prepare(input: &AttentionInput<'_>) -> Prepared {
     let &AttentionInput {
         batch,
         heads,
@@ -158,15 +180,11 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
         hd,
         ..
     } = input;
-    let keep = input.keep.clone().unwrap_or(0..0);
-    let group = heads / kv_heads;
-    // Padded keys are masked and their keys and values zero.
-    let n_kp = padded_keys(n_k);
-    let mask = additive_mask(input.mask, n_q, n_k);
     assert!(
         hd <= MAX_HEAD_DIM,
         "head dimension {hd} above {MAX_HEAD_DIM}"
     );
+    let n_kp = padded_keys(n_k);
     let block = hd * n_kp;
     assert_eq!(input.kt.len(), batch * kv_heads * block, "transposed keys");
     assert_eq!(
@@ -174,14 +192,39 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
         batch * kv_heads * block,
         "transposed values"
     );
-    let scale = 1.0 / (hd as f32).sqrt();
-    // Each head writes its kept rows straight into its part of `probs`, every value of it.
-    let needed = batch * heads * keep.len() * n_k;
+    Prepared {
+        batch,
+        heads,
+        kv_heads,
+        n_q,
+        n_k,
+        hd,
+        keep: input.keep.clone().unwrap_or(0..0),
+        group: heads / kv_heads,
+        n_kp,
+        mask: additive_mask(input.mask, n_q, n_k),
+        block,
+        scale: 1.0 / (hd as f32).sqrt(),
+    }
+}
+
+/// `probs` resized to `needed` values (a buffer kept across calls is not cleared, only
+/// overwritten).
+fn size_kept(probs: &mut Vec<f32>, needed: usize) {
     if probs.len() > needed {
         probs.truncate(needed);
     } else {
         probs.resize(needed, 0.0);
     }
+}
+
+fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> Vec<f32> {
+    let p = prepare(input);
+    let (batch, heads, kv_heads, n_q, n_k, hd) = (p.batch, p.heads, p.kv_heads, p.n_q, p.n_k, p.hd);
+    let (keep, group, n_kp, block, scale) = (p.keep, p.group, p.n_kp, p.block, p.scale);
+    let mask = p.mask;
+    // Each head writes its kept rows straight into its part of `probs`, every value of it.
+    size_kept(probs, batch * heads * keep.len() * n_k);
     let run = |bh: usize, probs: &mut [f32]| {
         let (b, h) = (bh / heads, bh % heads);
         let kv = (b * kv_heads + h / group) * block;
@@ -269,31 +312,10 @@ pub fn attention_with_entropy(
 }
 
 fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> EntropyAttention {
-    let &AttentionInput {
-        batch,
-        heads,
-        kv_heads,
-        n_q,
-        n_k,
-        hd,
-        ..
-    } = input;
-    let keep = input.keep.clone().unwrap_or(0..0);
-    let group = heads / kv_heads;
-    let n_kp = padded_keys(n_k);
-    let mask = additive_mask(input.mask, n_q, n_k);
-    assert!(
-        hd <= MAX_HEAD_DIM,
-        "head dimension {hd} above {MAX_HEAD_DIM}"
-    );
-    let block = hd * n_kp;
-    assert_eq!(input.kt.len(), batch * kv_heads * block, "transposed keys");
-    assert_eq!(
-        input.vt.len(),
-        batch * kv_heads * block,
-        "transposed values"
-    );
-    let scale = 1.0 / (hd as f32).sqrt();
+    let p = prepare(input);
+    let (batch, heads, kv_heads, n_q, n_k, hd) = (p.batch, p.heads, p.kv_heads, p.n_q, p.n_k, p.hd);
+    let (keep, group, n_kp, block, scale) = (p.keep, p.group, p.n_kp, p.block, p.scale);
+    let mask = p.mask;
     // Blocks of at most ENTROPY_ROWS rows, as many as a multiple of the threads, so they share
     // the threads evenly.
     let threads = rayon::current_num_threads().max(1);
@@ -380,12 +402,7 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
             cpu,
         }
     });
-    let needed = batch * heads * keep.len() * n_k;
-    if probs.len() > needed {
-        probs.truncate(needed);
-    } else {
-        probs.resize(needed, 0.0);
-    }
+    size_kept(probs, batch * heads * keep.len() * n_k);
     let mut out = Vec::with_capacity(batch * n_q * heads * hd);
     let mut mean_x_ln_x = Vec::with_capacity(batch * n_q);
     let mut entropy_cpu = Duration::ZERO;
