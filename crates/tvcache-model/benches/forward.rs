@@ -14,7 +14,8 @@
 //! `config.json` + `model.safetensors`, the token layout, the input embeddings, every plan and
 //! the hidden states burn computed for it (so the peer's outputs are checked against burn's) —
 //! and `burn.json` with every latency sample; plus one training step of the bundled policy's
-//! shape at batch 16 (`train.json`).
+//! shape at batch 16 (`train.json`). `… -- --train-only DIR` times only that training step (for
+//! profiling it).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -337,6 +338,10 @@ fn main() {
         .iter()
         .position(|a| a == "--peer")
         .map(|i| PathBuf::from(args.get(i + 1).expect("--peer DIR")));
+    if let Some(i) = args.iter().position(|a| a == "--train-only") {
+        train_step(&PathBuf::from(args.get(i + 1).expect("--train-only DIR")));
+        return;
+    }
     let device = Backend::default().device();
     let setups = vec![bench_setup(&device), bundled_setup(&device)];
     for setup in &setups {

@@ -16,8 +16,9 @@
 //!
 //! A fused projection computes exactly the outputs of the separate ones (every output is one
 //! fused multiply-add chain over `k` in order, [`kernels::matmul`]), so fusing changes no bit.
-//! No result depends on the CPU's vector width. Training differentiates burn's ops instead
-//! (`llama.rs`); `llama::tests` checks the two agree.
+//! No result depends on the CPU's vector width. Training differentiates burn's ops for the
+//! norms and projections and the host operations of `train_ops.rs` for attention and the
+//! SwiGLU gate (`llama.rs`); `llama::tests` checks this forward against burn's ops alone.
 
 use std::sync::OnceLock;
 
@@ -252,7 +253,7 @@ impl HostModel {
 /// `rotate_half([x₁, x₂]) = [−x₂, x₁]`, each product and the sum rounded separately (as
 /// burn's element-wise ops round them, so the two give the same bits).
 #[inline(always)]
-fn rope(x: &[f32], cos: &[f32], sin: &[f32], out: &mut [f32]) {
+pub(crate) fn rope(x: &[f32], cos: &[f32], sin: &[f32], out: &mut [f32]) {
     let half = x.len() / 2;
     for i in 0..half {
         out[i] = x[i] * cos[i] + (-x[i + half]) * sin[i];

@@ -7,7 +7,8 @@
 //! a few hundred tokens) that is most of a forward. These kernels work on the tensors' host
 //! data instead, loop over keys in blocks the compiler vectorises, take the exponential from a
 //! branch-free polynomial ([`exp`]) and spread the heads over burn-flex's own thread pool.
-//! Autodiff never comes here: training differentiates burn's ops (`llama.rs`).
+//! Training reaches the attention and SwiGLU kernels through `grad.rs`, whose backward they
+//! do not know about; everything else under autodiff is burn's ops (`llama.rs`).
 //!
 //! **Bit-identical at every vector width.** The loops run compiled for AVX-512 or AVX2 + FMA
 //! where the CPU has them and for the SSE2 baseline elsewhere (pulp's run-time dispatch). Every product-sum is a chain of
@@ -137,7 +138,7 @@ pub fn attention_into(input: &AttentionInput<'_>, probs: &mut Vec<f32>) -> Vec<f
 
 /// Which vector unit the kernels are compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Width {
+pub(crate) enum Width {
     /// AVX-512 where the CPU has it, else AVX2 + FMA where it has that.
     Widest,
     /// AVX2 + FMA where the CPU has it, for the tests that compare widths.
@@ -269,7 +270,7 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
 
 /// The mask as an additive term, `[n_q, padded_keys(n_k)]`, −∞ where masked or padded:
 /// `s·scale + m` in one rounding is `s·scale` where `m = 0` and −∞ where `m = −∞`.
-fn additive_mask(mask: &[bool], n_q: usize, n_k: usize) -> Vec<f32> {
+pub(crate) fn additive_mask(mask: &[bool], n_q: usize, n_k: usize) -> Vec<f32> {
     let n_kp = padded_keys(n_k);
     let mut out = vec![f32::NEG_INFINITY; n_q * n_kp];
     for (row, seen) in out.chunks_exact_mut(n_kp).zip(mask.chunks_exact(n_k)) {
@@ -430,7 +431,7 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
 /// Runs `op` compiled for the widest vector unit the CPU has that `width` allows, else for the
 /// baseline.
 #[inline(always)]
-fn dispatch<Op: WithSimd>(op: Op, width: Width) -> Op::Output {
+pub(crate) fn dispatch<Op: WithSimd>(op: Op, width: Width) -> Op::Output {
     #[cfg(target_arch = "x86_64")]
     {
         if width == Width::Widest
@@ -449,7 +450,7 @@ fn dispatch<Op: WithSimd>(op: Op, width: Width) -> Op::Output {
 
 /// `f(i)` for `i < n`, in order, on rayon's global pool: the one burn-flex runs its kernels
 /// on, so the two never oversubscribe the cores.
-fn on_pool<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+pub(crate) fn on_pool<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
     use rayon::prelude::*;
     (0..n).into_par_iter().map(f).collect()
 }
@@ -611,7 +612,7 @@ impl Head<'_> {
 /// One row's scores → probabilities, in place: `s·scale + m` (the additive mask), `e^(s − max)`,
 /// normalised; the sum in [`LANES`] partial sums. A row that sees no key is all zeros.
 #[inline(always)]
-fn softmax(row: &mut [f32], mask: &[f32], scale: f32) {
+pub(crate) fn softmax(row: &mut [f32], mask: &[f32], scale: f32) {
     let mut max = [f32::NEG_INFINITY; LANES];
     for (chunk, m) in row.chunks_exact_mut(LANES).zip(mask.chunks_exact(LANES)) {
         for l in 0..LANES {
@@ -641,7 +642,7 @@ fn softmax(row: &mut [f32], mask: &[f32], scale: f32) {
 
 /// The LANES partial sums added in lane order.
 #[inline(always)]
-fn lane_sum(acc: &[f32; LANES]) -> f32 {
+pub(crate) fn lane_sum(acc: &[f32; LANES]) -> f32 {
     acc.iter().fold(0.0, |s, &x| s + x)
 }
 

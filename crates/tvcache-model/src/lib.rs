@@ -11,7 +11,9 @@
 //! - [`Vla`]: the OpenVLA-OFT-shaped policy around it (raw-patch embedding, word prompt,
 //!   parallel action queries, linear action head).
 //! - [`Trainer`]: behaviour cloning with burn's autodiff and AdamW on the L1 loss of normalised
-//!   action chunks (OpenVLA-OFT's), over [`Vla::embed_batch`] / [`Vla::predict_batch`].
+//!   action chunks (OpenVLA-OFT's), over [`Vla::embed_batch`] / [`Vla::predict_batch`]; each
+//!   layer's attention (with RoPE) and SwiGLU gate are one host operation with a hand-written
+//!   backward (burn's backend-extension API).
 //! - [`flops`]: exact matmul FLOPs of what ran, beside the papers' convention.
 //!
 //! Only this crate knows burn. The backend is burn-flex on the CPU by default; the deprecated
@@ -21,6 +23,7 @@
 mod config;
 mod error;
 pub mod flops;
+mod grad;
 mod host;
 mod init;
 pub mod kernels;
@@ -30,6 +33,7 @@ mod planned;
 mod tokenizer;
 mod train;
 mod train_data;
+mod train_ops;
 mod vla;
 mod vla_config;
 mod vla_file;

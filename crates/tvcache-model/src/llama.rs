@@ -9,13 +9,16 @@ use burn::module::Module;
 use burn::nn::{Linear, RmsNorm};
 use burn::tensor::activation::{silu, softmax};
 use std::cell::OnceCell;
+use std::sync::Arc;
 
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::config::LlamaConfig;
+use crate::grad::Rotary;
 use crate::host::{HostCache, HostModel};
 use crate::init::Init;
 use crate::kernels;
+use crate::train_ops::{self, AttentionSpec};
 
 /// Multi-head self-attention with grouped key/value heads.
 #[derive(Module, Debug)]
@@ -112,6 +115,21 @@ impl Rope {
     /// The cos and sin tables on the host, `[max_positions, hd]` row-major.
     pub(crate) fn host_tables(&self) -> (Vec<f32>, Vec<f32>) {
         (self.host_cos.clone(), self.host_sin.clone())
+    }
+
+    /// The host tables' rows at `positions`, for training's attention (`train_ops.rs`).
+    pub(crate) fn rows(&self, positions: &[usize]) -> Rotary {
+        let hd = self.cos.dims()[1];
+        let rows = |table: &[f32]| -> Arc<[f32]> {
+            positions
+                .iter()
+                .flat_map(|&p| table[p * hd..(p + 1) * hd].iter().copied())
+                .collect()
+        };
+        Rotary {
+            cos: rows(&self.host_cos),
+            sin: rows(&self.host_sin),
+        }
     }
 
     /// The `[1, n, 1, hd]` cos/sin rows for the given positions, ready to broadcast.
@@ -211,6 +229,20 @@ impl Attention {
         self.o_proj.forward(attn)
     }
 
+    /// Projects `x` to queries `[B, n, N_H, hd]` and keys and values `[B, n, N_KV, hd]`,
+    /// before RoPE.
+    pub fn project(&self, x: Tensor<3>, cfg: &LlamaConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+        let [b, n, _] = x.dims();
+        let q = self.q_proj.forward(x.clone());
+        let k = self.k_proj.forward(x.clone());
+        let v = self.v_proj.forward(x);
+        (
+            q.reshape([b, n, cfg.heads, cfg.head_dim]),
+            k.reshape([b, n, cfg.kv_heads, cfg.head_dim]),
+            v.reshape([b, n, cfg.kv_heads, cfg.head_dim]),
+        )
+    }
+
     /// Projects `x` to rotated queries `[B, n, N_H, hd]` and keys/values `[B, N_KV, n, hd]`.
     pub fn qkv(
         &self,
@@ -219,13 +251,7 @@ impl Attention {
         cos: &Tensor<4>,
         sin: &Tensor<4>,
     ) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let [b, n, _] = x.dims();
-        let q = self.q_proj.forward(x.clone());
-        let k = self.k_proj.forward(x.clone());
-        let v = self.v_proj.forward(x);
-        let q = q.reshape([b, n, cfg.heads, cfg.head_dim]);
-        let k = k.reshape([b, n, cfg.kv_heads, cfg.head_dim]);
-        let v = v.reshape([b, n, cfg.kv_heads, cfg.head_dim]);
+        let (q, k, v) = self.project(x, cfg);
         let q = apply_rope(q, cos, sin);
         // [B, n, N_KV, hd] → [B, N_KV, n, hd]: the layout the cache stores.
         let k = apply_rope(k, cos, sin).swap_dims(1, 2);
@@ -302,10 +328,17 @@ impl Attention {
 }
 
 impl Mlp {
-    /// `down(silu(gate(x)) ⊙ up(x))`.
+    /// `down(silu(gate(x)) ⊙ up(x))`, the gate as burn's ops (the tests' reference).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let gate = self.gate_proj.forward(x.clone());
         self.down_proj.forward(silu(gate) * self.up_proj.forward(x))
+    }
+
+    /// [`Mlp::forward`] with the gate one host operation (`train_ops.rs`): what training runs.
+    pub(crate) fn forward_host(&self, x: Tensor<3>) -> Tensor<3> {
+        let gate = self.gate_proj.forward(x.clone());
+        self.down_proj
+            .forward(train_ops::swiglu(gate, self.up_proj.forward(x)))
     }
 }
 
@@ -425,21 +458,64 @@ impl Llama {
         positions: &[usize],
         bidirectional_from: usize,
     ) -> Tensor<3> {
+        self.forward_ops_with(embeds, positions, bidirectional_from, OpsPath::Host)
+    }
+
+    /// [`Llama::forward_plain_ops`] with attention and the SwiGLU gate as `attention` says.
+    pub(crate) fn forward_ops_with(
+        &self,
+        embeds: Tensor<3>,
+        positions: &[usize],
+        bidirectional_from: usize,
+        attention: OpsPath,
+    ) -> Tensor<3> {
         let device = embeds.device();
         let pos = index_tensor(positions, &device);
         let (cos, sin) = self.rope.tables(&pos);
-        let mask = Mask::new(positions, positions, bidirectional_from, &device);
+        let spec = AttentionSpec {
+            heads: self.config.heads,
+            kv_heads: self.config.kv_heads,
+            rope: self.rope.rows(positions),
+            mask: attention_mask(positions, positions, bidirectional_from).into(),
+        };
+        let mut mask = None;
         let mut h = embeds;
         for layer in &self.layers {
             let x = layer.input_layernorm.forward(h.clone());
-            let (q, k, v) = layer.self_attn.qkv(x, &self.config, &cos, &sin);
-            let attn = Attention::attend_explicit(q, k, v, mask.tensor(), &self.config);
+            let attn = match attention {
+                OpsPath::Host => {
+                    let (q, k, v) = layer.self_attn.project(x, &self.config);
+                    train_ops::attention(q, k, v, spec.clone())
+                }
+                OpsPath::Burn => {
+                    let (q, k, v) = layer.self_attn.qkv(x, &self.config, &cos, &sin);
+                    let mask = mask.get_or_insert_with(|| {
+                        Mask::new(positions, positions, bidirectional_from, &device)
+                    });
+                    Attention::attend_explicit(q, k, v, mask.tensor(), &self.config)
+                }
+            };
             h = h + layer.self_attn.output(attn);
             let x = layer.post_attention_layernorm.forward(h.clone());
-            h = h + layer.mlp.forward(x);
+            h = h + match attention {
+                OpsPath::Host => layer.mlp.forward_host(x),
+                OpsPath::Burn => layer.mlp.forward(x),
+            };
         }
         self.norm.forward(h)
     }
+}
+
+/// How [`Llama::forward_ops_with`] computes attention (with RoPE) and the SwiGLU gate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum OpsPath {
+    /// Each one operation with its own backward, on the host (`train_ops.rs`): what training
+    /// runs.
+    Host,
+    /// burn's ops (RoPE's halves, scores → mask → softmax → value product, `silu(g) · u`): the
+    /// reference the tests check the host operations against.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Burn,
 }
 
 /// A float tensor's values on the host, in row-major order. Every tensor of the backbone is
@@ -488,7 +564,7 @@ mod tests {
         let n = positions.len();
         let embeds = Tensor::<3>::random([2, n, cfg.hidden], normal, &device);
         let got = model.forward_plain_at(embeds.clone(), &positions, 30);
-        let want = model.forward_plain_ops(embeds, &positions, 30);
+        let want = model.forward_ops_with(embeds, &positions, 30, OpsPath::Burn);
         close(host_f32(got), host_f32(want), "hidden states");
 
         let (n_q, n_k) = (13, 29);
