@@ -527,10 +527,28 @@ pub(crate) fn host_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use burn::tensor::Distribution;
 
     use super::*;
+
+    /// A small backbone with every option the forwards handle: grouped heads (6 over 2) and
+    /// biases on every projection.
+    pub(crate) fn small_config() -> LlamaConfig {
+        LlamaConfig {
+            hidden: 48,
+            intermediate: 40,
+            layers: 2,
+            heads: 6,
+            kv_heads: 2,
+            head_dim: 8,
+            rms_eps: 1e-5,
+            rope_theta: 10_000.0,
+            max_positions: 64,
+            attention_bias: true,
+            mlp_bias: true,
+        }
+    }
 
     fn close(a: Vec<f32>, b: Vec<f32>, what: &str) {
         assert_eq!(a.len(), b.len(), "{what}: lengths");
@@ -545,19 +563,7 @@ mod tests {
     #[test]
     fn host_forward_matches_burns_ops() {
         let device = Device::flex();
-        let cfg = LlamaConfig {
-            hidden: 48,
-            intermediate: 40,
-            layers: 2,
-            heads: 6,
-            kv_heads: 2,
-            head_dim: 8,
-            rms_eps: 1e-5,
-            rope_theta: 10_000.0,
-            max_positions: 64,
-            attention_bias: true,
-            mlp_bias: true,
-        };
+        let cfg = small_config();
         let model = Llama::random(cfg, &mut Init::new(3), &device);
         let normal = Distribution::Normal(0.0, 1.0);
         let positions: Vec<usize> = (0..40).filter(|p| p % 3 != 1).collect();

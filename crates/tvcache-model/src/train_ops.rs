@@ -247,8 +247,8 @@ pub(crate) fn attention(
 mod tests {
     use burn::tensor::{Device, Distribution};
 
-    use crate::config::LlamaConfig;
     use crate::init::Init;
+    use crate::llama::tests::small_config;
     use crate::llama::{Llama, OpsPath, host_f32};
 
     /// `a` within `tol` of `b` relative to `b`'s largest magnitude.
@@ -269,19 +269,7 @@ mod tests {
     #[test]
     fn host_ops_gradients_match_burns_ops() {
         let device = Device::flex().autodiff();
-        let cfg = LlamaConfig {
-            hidden: 48,
-            intermediate: 40,
-            layers: 2,
-            heads: 6,
-            kv_heads: 2,
-            head_dim: 8,
-            rms_eps: 1e-5,
-            rope_theta: 10_000.0,
-            max_positions: 64,
-            attention_bias: true,
-            mlp_bias: true,
-        };
+        let cfg = small_config();
         let model = Llama::random(cfg, &mut Init::new(5), &device);
         let normal = Distribution::Normal(0.0, 1.0);
         let positions: Vec<usize> = (0..40).filter(|p| p % 3 != 1).collect();
