@@ -165,6 +165,39 @@ fn train_rejects_bad_flags_without_writing() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `--tokenizer bpe` writes a `bpe` tokenizer.json that the model loads and evaluates with; a
+/// vocabulary size below 2 is refused before anything is written.
+#[test]
+fn train_learns_a_bpe_tokenizer() {
+    let dir = scratch("train-bpe");
+    let out = dir.join("run");
+    let o = train(
+        out.to_str().unwrap(),
+        "2",
+        &["--tokenizer", "bpe", "--vocab-size", "64"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let tokenizer = json(&out.join("model/tokenizer.json"));
+    assert_eq!(tokenizer["kind"], "bpe");
+    let vocab = tokenizer["vocab"].as_array().unwrap().len();
+    let merges = tokenizer["merges"].as_array().unwrap().len();
+    assert!(vocab <= 64 && merges > 0, "{vocab} pieces, {merges} merges");
+    assert_eq!(json(&out.join("train.json"))["shape"]["tokenizer"], "bpe");
+    let text = eval_reach(&out.join("model"), &dir.join("policy.md"));
+    assert!(text.contains("| reach-v3 | 2 |"), "{text}");
+
+    let refused = dir.join("refused");
+    let o = train(
+        refused.to_str().unwrap(),
+        "2",
+        &["--tokenizer", "bpe", "--vocab-size", "1"],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--vocab-size: 1"), "{}", stderr(&o));
+    assert!(!refused.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A copy of the bundled reach episodes with `success` set to `false` in the named ones.
 fn reach_with_failures(dir: &std::path::Path, failed: &[&str]) -> std::path::PathBuf {
     let data = dir.join("data");

@@ -34,6 +34,45 @@ pub struct ModelShape {
     /// The gripper's action dimension, compared by sign in the proxies.
     #[arg(long)]
     pub gripper_dim: Option<usize>,
+    /// The tokenizer learned from the episodes' instructions: `words` (one id per word seen,
+    /// `<unk>` for others, the bundled policy's) or `bpe` (subword pieces, so unseen words still
+    /// map to pieces of them).
+    #[arg(long, value_enum, default_value_t = TokenizerKind::Words)]
+    #[serde(default)]
+    pub tokenizer: TokenizerKind,
+    /// The largest `bpe` vocabulary, `<unk>` and the characters included (our choice: a few
+    /// tasks' instructions fill a few hundred pieces before every word is one piece).
+    #[arg(long, default_value_t = DEFAULT_VOCAB)]
+    #[serde(default = "default_vocab")]
+    pub vocab_size: usize,
+}
+
+/// The tokenizer kinds `tokenizer.json` holds.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum TokenizerKind {
+    /// One id per word seen.
+    #[default]
+    Words,
+    /// Byte-pair-encoding pieces.
+    Bpe,
+}
+
+/// `--vocab-size`'s default.
+const DEFAULT_VOCAB: usize = 512;
+
+fn default_vocab() -> usize {
+    DEFAULT_VOCAB
 }
 
 impl ModelShape {
@@ -116,7 +155,15 @@ pub fn random_model(
     if shape.chunk == 0 {
         bail!("--chunk: 0 must be positive");
     }
-    let tokenizer =
-        Tokenizer::from_instructions(ds.episodes.iter().map(|e| e.instruction.as_str()));
+    let instructions = ds.episodes.iter().map(|e| e.instruction.as_str());
+    let tokenizer = match shape.tokenizer {
+        TokenizerKind::Words => Tokenizer::from_instructions(instructions),
+        TokenizerKind::Bpe => {
+            if shape.vocab_size < 2 {
+                bail!("--vocab-size: {} must be at least 2", shape.vocab_size);
+            }
+            Tokenizer::bpe_from_instructions(instructions, shape.vocab_size)
+        }
+    };
     Ok(Vla::random(backbone, config, tokenizer, seed, device))
 }
