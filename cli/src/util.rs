@@ -3,4 +3,5 @@
 pub mod files;
 pub mod flags;
 pub mod model_shape;
+pub mod paraphrases;
 pub mod progress;

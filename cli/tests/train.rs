@@ -198,6 +198,88 @@ fn train_learns_a_bpe_tokenizer() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `--paraphrases` trains on every wording (each frame a sample once per wording) and records
+/// them in train.json; `eval --paraphrases` measures the held-out wordings; a file holding a
+/// held-out sentence among the training ones is refused in one line, before anything is written.
+#[test]
+fn paraphrases_train_every_wording_and_eval_measures_held_out_ones() {
+    let dir = scratch("train-paraphrases");
+    let file = "fixtures/instructions/paraphrases.json";
+    let plain = train(dir.join("plain").to_str().unwrap(), "2", &[]);
+    assert!(plain.status.success(), "{}", stderr(&plain));
+    let out = dir.join("run");
+    let o = train(
+        out.to_str().unwrap(),
+        "2",
+        &["--paraphrases", file, "--tokenizer", "bpe"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let samples = |o: &std::process::Output| -> usize {
+        let err = stderr(o);
+        let line = err
+            .lines()
+            .find(|l| l.contains(" samples, "))
+            .unwrap()
+            .to_owned();
+        line.split(" samples")
+            .next()
+            .unwrap()
+            .rsplit(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    // reach-v3 has six training wordings, the recorded one among them.
+    assert_eq!(samples(&o), 6 * samples(&plain));
+    let config = json(&out.join("train.json"));
+    assert_eq!(
+        config["paraphrases"]["reach-v3"].as_array().unwrap().len(),
+        6
+    );
+
+    let report = dir.join("policy.md");
+    let e = tvcache(&[
+        "eval",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--model",
+        out.join("model").to_str().unwrap(),
+        "--paraphrases",
+        file,
+        "--out",
+        report.to_str().unwrap(),
+    ]);
+    assert!(e.status.success(), "{}", stderr(&e));
+    let text = std::fs::read_to_string(&report).unwrap();
+    assert!(text.contains("## Wording"), "{text}");
+    assert!(text.contains("| reach-v3 | 3 |"), "{text}");
+
+    let bad = dir.join("bad.json");
+    std::fs::write(
+        &bad,
+        r#"{"train": {"reach-v3": ["go"]}, "held_out": {"reach-v3": ["go"]}}"#,
+    )
+    .unwrap();
+    let refused = dir.join("refused");
+    let o = train(
+        refused.to_str().unwrap(),
+        "2",
+        &["--paraphrases", bad.to_str().unwrap()],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(
+        err.contains(
+            "bad.json: field `held_out.reach-v3[0]`: \"go\" is also a training instruction"
+        ),
+        "{err}"
+    );
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(!refused.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A copy of the bundled reach episodes with `success` set to `false` in the named ones.
 fn reach_with_failures(dir: &std::path::Path, failed: &[&str]) -> std::path::PathBuf {
     let data = dir.join("data");

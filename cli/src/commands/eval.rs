@@ -7,10 +7,14 @@
 //!   between training and evaluation data).
 //! - **Instruction sensitivity**: the same frames with the next task's instruction (tasks in
 //!   dataset order, cyclically): how far the predicted actions move, and the action error then.
+//! - **Wording** (`--paraphrases FILE`): the same frames with each held-out wording of their
+//!   task's instruction (the file's `held_out` lists, never trained on): the action error then,
+//!   against that under the recorded instruction.
 //! - **Attention structure**: per layer and head, the text→vision entropy `H_l^(n)` of paper
 //!   §III-C (mean over text rows and over every step of every episode) against the uniform
 //!   maximum `ln L_v`, and the layers TVCache selects for reuse on these episodes.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
@@ -25,6 +29,7 @@ use tvcache_types::{Capture, CaptureRequest, Retention, TextVisionAttention};
 
 use crate::replay::{ReplayArgs, Session, as_frames, observation, query_frames};
 use crate::util::files::write_file;
+use crate::util::paraphrases::Paraphrases;
 
 /// Arguments of `eval`.
 #[derive(Debug, Args)]
@@ -40,6 +45,27 @@ pub struct EvalArgs {
     /// Print the report as JSON instead of Markdown.
     #[arg(long)]
     json: bool,
+    /// Also measure the action error under each task's held-out wordings in this file
+    /// (`held_out`; see `train --paraphrases`).
+    #[arg(long, value_name = "FILE")]
+    paraphrases: Option<PathBuf>,
+}
+
+/// One task's action error under held-out wordings of its instruction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WordingErrors {
+    /// Task name.
+    pub task: String,
+    /// Held-out wordings.
+    pub wordings: usize,
+    /// Frames judged (each under every wording).
+    pub frames: usize,
+    /// Under the recorded instruction.
+    pub recorded: f64,
+    /// Under the held-out wordings, over every frame and wording.
+    pub held_out: f64,
+    /// The worst wording's mean error.
+    pub worst: f64,
 }
 
 /// One task's action errors.
@@ -78,6 +104,9 @@ pub struct PolicyReport {
     pub retention: f64,
     /// Per layer: the fraction of TVCache's queries that chose it as a reuse layer.
     pub reuse_layer_share: Vec<f64>,
+    /// Per task with held-out wordings (`--paraphrases`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub wording: Vec<WordingErrors>,
 }
 
 /// Per layer and head, the text→vision entropy summed over the evaluated queries.
@@ -129,8 +158,12 @@ fn mae(a: &[f32], b: &[f32]) -> f64 {
 pub fn run(args: &EvalArgs) -> Result<()> {
     let retention = Retention::new(args.retention)
         .with_context(|| format!("--retention: {}", args.retention))?;
+    let held_out = match &args.paraphrases {
+        Some(path) => Paraphrases::load(path)?.held_out,
+        None => BTreeMap::new(),
+    };
     let session = Session::open(&args.replay)?;
-    let report = evaluate(&session, retention)?;
+    let report = evaluate(&session, retention, &held_out)?;
     let text = if args.json {
         serde_json::to_string_pretty(&report)? + "\n"
     } else {
@@ -143,8 +176,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Builds the report.
-pub fn evaluate(session: &Session, retention: Retention) -> Result<PolicyReport> {
+/// Builds the report; `held_out` holds, per task, the wordings of the wording measurement.
+pub fn evaluate(
+    session: &Session,
+    retention: Retention,
+    held_out: &BTreeMap<String, Vec<String>>,
+) -> Result<PolicyReport> {
     let model = &session.model;
     let cfg = model.config();
     let layers = model.backbone.config().layers;
@@ -159,7 +196,16 @@ pub fn evaluate(session: &Session, retention: Retention) -> Result<PolicyReport>
         sums: vec![vec![0.0; heads]; layers],
         steps: 0,
     };
-    let bar = crate::util::progress::bar(session.queries() as u64 * 2, "evaluating");
+    let wordings_of = |task: &str| held_out.get(task).map_or(&[][..], Vec::as_slice);
+    let extra: usize = tasks
+        .iter()
+        .map(|(task, idx)| {
+            let frames: usize = idx.iter().map(|&i| ds.episodes[i].len()).sum();
+            frames * wordings_of(task.as_str()).len()
+        })
+        .sum();
+    let bar = crate::util::progress::bar(session.queries() as u64 * 2 + extra as u64, "evaluating");
+    let mut wording: Vec<WordingErrors> = Vec::new();
     let mut rows: Vec<TaskErrors> = Vec::new();
     // Every token computed: the full-token method, capturing every head's text→vision block at
     // every layer for the entropies; the swapped instruction without capture.
@@ -191,6 +237,9 @@ pub fn evaluate(session: &Session, retention: Retention) -> Result<PolicyReport>
             }
         }
         let constant: Vec<f32> = mean.iter().map(|m| (m / count as f64) as f32).collect();
+        let wordings = wordings_of(task.as_str());
+        let mut per_wording = vec![0.0f64; wordings.len()];
+        let mut recorded = 0.0f64;
         let mut e = TaskErrors {
             task: task.clone(),
             episodes: idx.len(),
@@ -224,12 +273,34 @@ pub fn evaluate(session: &Session, retention: Retention) -> Result<PolicyReport>
                 );
                 bar.inc(1);
                 let expert = &ep.actions[t];
+                for (w, instruction) in wordings.iter().enumerate() {
+                    swap_session.reset();
+                    let reworded = first_action(
+                        swap_session
+                            .step(&tvcache_runtime::Observation { instruction, ..obs })?
+                            .actions,
+                    );
+                    per_wording[w] += mae(&reworded, expert);
+                    bar.inc(1);
+                }
+                recorded += mae(&mine, expert);
                 e.frames += 1;
                 e.policy += mae(&mine, expert);
                 e.constant += mae(&constant, expert);
                 e.swap_change += mae(&theirs, &mine);
                 e.swap_error += mae(&theirs, expert);
             }
+        }
+        if !wordings.is_empty() {
+            let n = e.frames.max(1) as f64;
+            wording.push(WordingErrors {
+                task: task.clone(),
+                wordings: wordings.len(),
+                frames: e.frames,
+                recorded: recorded / n,
+                held_out: per_wording.iter().sum::<f64>() / (n * wordings.len() as f64),
+                worst: per_wording.iter().fold(0.0f64, |m, &x| m.max(x / n)),
+            });
         }
         rows.push(e);
     }
@@ -292,6 +363,7 @@ pub fn evaluate(session: &Session, retention: Retention) -> Result<PolicyReport>
             .iter()
             .map(|&c| c as f64 / queries.max(1) as f64)
             .collect(),
+        wording,
     })
 }
 
@@ -334,6 +406,32 @@ pub fn markdown(r: &PolicyReport) -> String {
             t.swap_change,
             t.swap_error
         );
+    }
+    if !r.wording.is_empty() {
+        let _ = writeln!(s, "\n## Wording\n");
+        let _ = writeln!(
+            s,
+            "The same frames with each held-out wording of the task's instruction (never \
+             trained on): the action error then, against that under the recorded instruction.\n"
+        );
+        let _ = writeln!(
+            s,
+            "| task | wordings | frames | recorded: error | held out: error | held out / recorded | worst wording |"
+        );
+        let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|");
+        for w in &r.wording {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {:.4} | {:.4} | {:.2} | {:.4} |",
+                w.task,
+                w.wordings,
+                w.frames,
+                w.recorded,
+                w.held_out,
+                w.held_out / w.recorded.max(1e-12),
+                w.worst
+            );
+        }
     }
     let _ = writeln!(s, "\n## Text→vision attention entropy per layer and head\n");
     let _ = writeln!(

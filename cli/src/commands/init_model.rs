@@ -37,6 +37,7 @@ pub fn run(args: &InitModelArgs) -> Result<()> {
         &ds,
         &args.shape,
         None,
+        std::iter::empty(),
         args.seed,
         &Backend::default().device(),
     )?;

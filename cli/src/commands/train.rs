@@ -23,6 +23,7 @@
 //! copies of `train.json` and `loss.csv`; after `--init`, `model/init/` holds those of the
 //! starting policy, and so on down its own `init/`).
 
+use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -36,6 +37,7 @@ use tvcache_model::{Backend, OptimSettings, Sample, Trainer, TrainingData, Vla, 
 
 use crate::util::files::{write_file, write_json};
 use crate::util::model_shape::{ModelShape, random_model};
+use crate::util::paraphrases::Paraphrases;
 use crate::util::progress;
 
 /// Arguments of `train`.
@@ -76,6 +78,11 @@ pub struct TrainArgs {
     /// Start from this trained policy's weights instead of random ones (fine-tuning).
     #[arg(long, value_name = "MODEL_DIR")]
     init: Option<PathBuf>,
+    /// Also train on these wordings of each task's instruction (the file's `train` lists;
+    /// `tvcache_cli::util::paraphrases`): every frame is a sample once per wording. A new
+    /// tokenizer learns their words too; one kept by --init does not.
+    #[arg(long, value_name = "FILE")]
+    paraphrases: Option<PathBuf>,
     /// Continue from the newest checkpoint in --out.
     #[arg(long)]
     resume: bool,
@@ -112,6 +119,9 @@ pub struct TrainConfig {
     /// The policy the weights started from (`--init`), as given; none: random weights.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<PathBuf>,
+    /// Per task, the instructions trained on besides the recorded ones (`--paraphrases`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub paraphrases: BTreeMap<String, Vec<String>>,
 }
 
 /// `checkpoints/latest.json`.
@@ -187,6 +197,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         action_high: high,
         checkpoint_every: args.checkpoint_every,
         init: args.init.clone(),
+        paraphrases: match &args.paraphrases {
+            Some(path) => Paraphrases::load(path)?.train,
+            None => BTreeMap::new(),
+        },
     };
     let config_path = args.out.join("train.json");
     let checkpoints = args.out.join("checkpoints");
@@ -218,7 +232,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             Some(model) => model,
             None => {
                 let bounds = Some((config.action_low.clone(), config.action_high.clone()));
-                random_model(&ds, &config.shape, bounds, config.seed, &device)?
+                let extra = config.paraphrases.values().flatten().map(String::as_str);
+                random_model(&ds, &config.shape, bounds, extra, config.seed, &device)?
             }
         };
         (Trainer::new(model, config.optim.clone()), 0)
@@ -227,7 +242,13 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         ds.episodes.iter().map(|e| e.len() as u64).sum(),
         "decoding frames",
     );
-    let data = TrainingData::load(&ds, trainer.model(), config.control_hz, || decoding.inc(1))?;
+    let data = TrainingData::load(
+        &ds,
+        trainer.model(),
+        config.control_hz,
+        &config.paraphrases,
+        || decoding.inc(1),
+    )?;
     decoding.finish_and_clear();
     let per_epoch = data.batches_per_epoch(config.batch_size);
     if per_epoch == 0 {

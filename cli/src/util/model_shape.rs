@@ -83,12 +83,14 @@ impl ModelShape {
     }
 }
 
-/// A randomly initialised policy of `shape` for the episodes of `ds`, on `device`. The action
-/// bounds are `bounds` when given, else each dimension's minimum and maximum over `ds`.
-pub fn random_model(
-    ds: &Dataset,
+/// A randomly initialised policy of `shape` for the episodes of `ds`, on `device`, its
+/// tokenizer learned from their instructions and the `extra` ones. The action bounds are
+/// `bounds` when given, else each dimension's minimum and maximum over `ds`.
+pub fn random_model<'a>(
+    ds: &'a Dataset,
     shape: &ModelShape,
     bounds: Option<(Vec<f32>, Vec<f32>)>,
+    extra: impl Iterator<Item = &'a str>,
     seed: u64,
     device: &tvcache_model::Device,
 ) -> Result<Vla> {
@@ -155,7 +157,11 @@ pub fn random_model(
     if shape.chunk == 0 {
         bail!("--chunk: 0 must be positive");
     }
-    let instructions = ds.episodes.iter().map(|e| e.instruction.as_str());
+    let instructions = ds
+        .episodes
+        .iter()
+        .map(|e| e.instruction.as_str())
+        .chain(extra);
     let tokenizer = match shape.tokenizer {
         TokenizerKind::Words => Tokenizer::from_instructions(instructions),
         TokenizerKind::Bpe => {

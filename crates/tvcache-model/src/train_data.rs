@@ -1,6 +1,8 @@
 //! The training data pipeline of [`crate::Trainer`]: recorded episodes decoded once into memory,
 //! the normalisation bounds, the per-epoch sample order and the host batches.
 //!
+//! A sample is a frame with one of its episode's instructions: the recorded one, or a paraphrase
+//! of its task given to [`TrainingData::load`] (every frame is a sample once per instruction).
 //! Samples are grouped by prompt length, since a batch's prompts must be equally long; the
 //! order of an epoch is a pure function of the seed and the epoch, so a resumed run sees the
 //! same batches as a straight one.
@@ -15,13 +17,16 @@ use crate::init::Init;
 use crate::train::Batch;
 use crate::vla::{Vla, patchify};
 
-/// One sample: an episode (its index in the dataset) and a frame.
+/// One sample: an episode (its index in the dataset), a frame and an instruction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Sample {
     /// Episode index.
     pub episode: usize,
     /// Frame index.
     pub frame: usize,
+    /// Which of the episode's instructions: 0 the recorded one, `k` its task's `k`-th
+    /// paraphrase that differs from it.
+    pub instruction: usize,
 }
 
 /// The training data in memory: decoded frames, prompts, proprio and normalised target chunks,
@@ -30,7 +35,8 @@ pub struct Sample {
 pub struct TrainingData {
     /// Per episode and frame, every camera's RGB8 frame back to back.
     frames: Vec<Vec<Vec<u8>>>,
-    prompts: Vec<Vec<usize>>,
+    /// Per episode, the prompt of each of its instructions.
+    prompts: Vec<Vec<Vec<usize>>>,
     proprio: Vec<Option<Vec<Vec<f32>>>>,
     /// Per episode and frame, the normalised chunk `[chunk · A]`.
     targets: Vec<Vec<Vec<f32>>>,
@@ -41,11 +47,13 @@ impl TrainingData {
     /// Decodes every frame of `ds` and builds every sample's target chunk for `model` at
     /// `control_hz`: step `k` of the chunk at frame `t` is the expert's action at frame
     /// `t + k·fps/control_hz` (the last frame's past the end), normalised with the model's
-    /// bounds. `on_frame` runs after every decoded frame.
+    /// bounds. Each episode's instructions are its recorded one and the `paraphrases` of its
+    /// task that differ from it. `on_frame` runs after every decoded frame.
     pub fn load(
         ds: &Dataset,
         model: &Vla,
         control_hz: f64,
+        paraphrases: &BTreeMap<String, Vec<String>>,
         mut on_frame: impl FnMut(),
     ) -> Result<Self, ModelError> {
         let chunk = model.config().chunk;
@@ -85,13 +93,25 @@ impl TrainingData {
                         .collect()
                 })
                 .collect();
-            let prompt = model.encode(&ep.instruction);
-            by_len
-                .entry(prompt.len())
-                .or_default()
-                .extend((0..ep.len()).map(|frame| Sample { episode: e, frame }));
+            let mut instructions = vec![ep.instruction.as_str()];
+            for p in paraphrases.get(&ep.task).into_iter().flatten() {
+                if !instructions.contains(&p.as_str()) {
+                    instructions.push(p);
+                }
+            }
+            let prompts: Vec<Vec<usize>> = instructions.iter().map(|i| model.encode(i)).collect();
+            for (instruction, prompt) in prompts.iter().enumerate() {
+                by_len
+                    .entry(prompt.len())
+                    .or_default()
+                    .extend((0..ep.len()).map(|frame| Sample {
+                        episode: e,
+                        frame,
+                        instruction,
+                    }));
+            }
             data.frames.push(frames);
-            data.prompts.push(prompt);
+            data.prompts.push(prompts);
             data.proprio.push(ep.proprio.clone());
             data.targets.push(targets);
         }
@@ -150,7 +170,9 @@ impl TrainingData {
                 .map(|c| Frame::new(h, w, c))
                 .collect::<Result<Vec<_>, _>>()?;
             batch.patches.extend(patchify(&cams, &grid)?);
-            batch.prompts.extend(&self.prompts[s.episode]);
+            batch
+                .prompts
+                .extend(&self.prompts[s.episode][s.instruction]);
             if let Some(p) = batch.proprio.as_mut() {
                 let Some(rows) = &self.proprio[s.episode] else {
                     return Err(ModelError::Shape {
@@ -208,7 +230,13 @@ mod tests {
                 .iter()
                 .map(|&n| {
                     episode += 1;
-                    (0..n).map(|frame| Sample { episode, frame }).collect()
+                    (0..n)
+                        .map(|frame| Sample {
+                            episode,
+                            frame,
+                            instruction: 0,
+                        })
+                        .collect()
                 })
                 .collect(),
         }
