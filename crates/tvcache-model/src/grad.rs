@@ -424,67 +424,48 @@ impl HeadGrad<'_, '_> {
 }
 
 /// Elements per task of the element-wise kernels: every task's share is fixed by the length
-/// alone, so the results do not depend on the thread count (they would not anyway: no sums).
+/// alone (the results do not depend on it anyway: no sums).
 const CHUNK: usize = 1 << 14;
 
-/// `f(input chunk index, output chunk)` over `out` in [`CHUNK`]s on the pool.
-fn chunked(out: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync + Send) {
-    use rayon::prelude::*;
-    out.par_chunks_mut(CHUNK)
-        .enumerate()
-        .for_each(|(c, o)| f(c * CHUNK, o));
-}
-
-/// The SwiGLU gate `silu(g)·u = g·σ(g)·u` element by element ([`kernels::swiglu`]'s formula),
-/// on the pool.
+/// The SwiGLU gate `silu(g)·u` element by element ([`kernels::swiglu_into`]), on the pool.
 pub(crate) fn swiglu(gate: &[f32], up: &[f32]) -> Vec<f32> {
+    use rayon::prelude::*;
     assert_eq!(gate.len(), up.len(), "gate and up");
     let mut out = vec![0.0f32; gate.len()];
-    chunked(&mut out, |at, o| {
-        let (g, u) = (&gate[at..at + o.len()], &up[at..at + o.len()]);
-        tvcache_types::entropy::vectorized(
-            #[inline(always)]
-            || {
-                for ((o, &g), &u) in o.iter_mut().zip(g).zip(u) {
-                    *o = g / (1.0 + kernels::exp(-g)) * u;
-                }
-            },
-        );
+    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| {
+        let at = c * CHUNK;
+        kernels::swiglu_into(&gate[at..at + o.len()], &up[at..at + o.len()], o);
     });
     out
 }
 
-/// The gradients of [`swiglu`]'s inputs from that of its output `dy`: with `σ = σ(g)`,
-/// `∂g = dy·u·σ·(1 + g·(1 − σ))` and `∂u = dy·g·σ`.
+/// The gradients of [`swiglu`]'s inputs from that of its output `dy`, in one pass: with
+/// `σ = σ(g)`, `∂g = dy·u·σ·(1 + g·(1 − σ))` and `∂u = dy·g·σ`.
 pub(crate) fn swiglu_backward(gate: &[f32], up: &[f32], dy: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    use rayon::prelude::*;
+    assert_eq!(gate.len(), up.len(), "gate and up");
     assert_eq!(gate.len(), dy.len(), "output gradient");
     let mut dg = vec![0.0f32; gate.len()];
-    chunked(&mut dg, |at, o| {
-        let len = o.len();
-        let (g, u, dy) = (&gate[at..at + len], &up[at..at + len], &dy[at..at + len]);
-        tvcache_types::entropy::vectorized(
-            #[inline(always)]
-            || {
-                for (((o, &g), &u), &dy) in o.iter_mut().zip(g).zip(u).zip(dy) {
-                    let s = 1.0 / (1.0 + kernels::exp(-g));
-                    *o = dy * u * s * (1.0 + g * (1.0 - s));
-                }
-            },
-        );
-    });
     let mut du = vec![0.0f32; gate.len()];
-    chunked(&mut du, |at, o| {
-        let len = o.len();
-        let (g, dy) = (&gate[at..at + len], &dy[at..at + len]);
-        tvcache_types::entropy::vectorized(
-            #[inline(always)]
-            || {
-                for ((o, &g), &dy) in o.iter_mut().zip(g).zip(dy) {
-                    *o = dy * (g / (1.0 + kernels::exp(-g)));
-                }
-            },
-        );
-    });
+    dg.par_chunks_mut(CHUNK)
+        .zip(du.par_chunks_mut(CHUNK))
+        .enumerate()
+        .for_each(|(c, (dg, du))| {
+            let at = c * CHUNK;
+            let len = dg.len();
+            let (g, u, dy) = (&gate[at..at + len], &up[at..at + len], &dy[at..at + len]);
+            tvcache_types::entropy::vectorized(
+                #[inline(always)]
+                || {
+                    for i in 0..len {
+                        let denominator = 1.0 + kernels::exp(-g[i]);
+                        let s = 1.0 / denominator;
+                        dg[i] = dy[i] * u[i] * s * (1.0 + g[i] * (1.0 - s));
+                        du[i] = dy[i] * (g[i] / denominator);
+                    }
+                },
+            );
+        });
     (dg, du)
 }
 

@@ -271,9 +271,9 @@ fn add_assign(a: &mut [f32], b: &[f32]) {
 
 /// The SwiGLU gate of rows holding gate and up side by side (`[rows, 2m]` → `[rows, m]`).
 fn swiglu_rows(gate_up: &[f32], m: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(gate_up.len() / 2);
-    for row in gate_up.chunks_exact(2 * m) {
-        out.extend(kernels::swiglu(&row[..m], &row[m..]));
+    let mut out = vec![0.0f32; gate_up.len() / 2];
+    for (row, o) in gate_up.chunks_exact(2 * m).zip(out.chunks_exact_mut(m)) {
+        kernels::swiglu_into(&row[..m], &row[m..], o);
     }
     out
 }

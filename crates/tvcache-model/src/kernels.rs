@@ -66,8 +66,15 @@ pub fn exp(x: f32) -> f32 {
 
 /// The SwiGLU gate `silu(g)·u = g·σ(g)·u`, `σ(g) = 1 / (1 + e^(−g))`, element by element.
 pub fn swiglu(gate: &[f32], up: &[f32]) -> Vec<f32> {
-    debug_assert_eq!(gate.len(), up.len());
     let mut out = vec![0.0f32; gate.len()];
+    swiglu_into(gate, up, &mut out);
+    out
+}
+
+/// [`swiglu`] written into `out` (the same length as `gate` and `up`).
+pub fn swiglu_into(gate: &[f32], up: &[f32], out: &mut [f32]) {
+    debug_assert_eq!(gate.len(), up.len());
+    debug_assert_eq!(gate.len(), out.len());
     vectorized(
         #[inline(always)]
         || {
@@ -76,7 +83,6 @@ pub fn swiglu(gate: &[f32], up: &[f32]) -> Vec<f32> {
             }
         },
     );
-    out
 }
 
 /// One attention call: queries, keys and values of every head, the mask, and which query rows'

@@ -469,29 +469,36 @@ impl Llama {
         bidirectional_from: usize,
         attention: OpsPath,
     ) -> Tensor<3> {
+        // What the path's attention reads, made once for every layer.
+        enum Inputs {
+            Host(AttentionSpec),
+            Burn(Box<(Tensor<4>, Tensor<4>, Mask)>),
+        }
         let device = embeds.device();
-        let pos = index_tensor(positions, &device);
-        let (cos, sin) = self.rope.tables(&pos);
-        let spec = AttentionSpec {
-            heads: self.config.heads,
-            kv_heads: self.config.kv_heads,
-            rope: self.rope.rows(positions),
-            mask: attention_mask(positions, positions, bidirectional_from).into(),
+        let inputs = match attention {
+            OpsPath::Host => Inputs::Host(AttentionSpec {
+                heads: self.config.heads,
+                kv_heads: self.config.kv_heads,
+                rope: self.rope.rows(positions),
+                mask: attention_mask(positions, positions, bidirectional_from).into(),
+            }),
+            OpsPath::Burn => {
+                let (cos, sin) = self.rope.tables(&index_tensor(positions, &device));
+                let mask = Mask::new(positions, positions, bidirectional_from, &device);
+                Inputs::Burn(Box::new((cos, sin, mask)))
+            }
         };
-        let mut mask = None;
         let mut h = embeds;
         for layer in &self.layers {
             let x = layer.input_layernorm.forward(h.clone());
-            let attn = match attention {
-                OpsPath::Host => {
+            let attn = match &inputs {
+                Inputs::Host(spec) => {
                     let (q, k, v) = layer.self_attn.project(x, &self.config);
                     train_ops::attention(q, k, v, spec.clone())
                 }
-                OpsPath::Burn => {
-                    let (q, k, v) = layer.self_attn.qkv(x, &self.config, &cos, &sin);
-                    let mask = mask.get_or_insert_with(|| {
-                        Mask::new(positions, positions, bidirectional_from, &device)
-                    });
+                Inputs::Burn(burn_inputs) => {
+                    let (cos, sin, mask) = &**burn_inputs;
+                    let (q, k, v) = layer.self_attn.qkv(x, &self.config, cos, sin);
                     Attention::attend_explicit(q, k, v, mask.tensor(), &self.config)
                 }
             };
