@@ -332,6 +332,19 @@ fn train_skips_failed_episodes_and_refuses_a_dataset_of_only_failures() {
         stderr(&o)
     );
     assert!(!out.exists(), "nothing written for a refused run");
+
+    // A failed rollout whose actions are an expert's labels (DAgger's) is a demonstration.
+    let labelled = reach_with_failures(&dir.join("labelled"), &["ep_101"]);
+    let path = labelled.join("ep_101/episode.json");
+    let mut v = json(&path);
+    v["labels"] = serde_json::Value::String("expert".to_owned());
+    std::fs::write(&path, v.to_string()).unwrap();
+    let out = dir.join("labelled-run");
+    let o = train_on(labelled.to_str().unwrap(), out.to_str().unwrap(), "2", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("skipping"), "{}", stderr(&o));
+    let config = json(&out.join("train.json"));
+    assert_eq!(config["episode_frames"].as_array().unwrap().len(), 2);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -117,6 +117,8 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
             "fixtures/episodes",
             "--model",
             "fixtures/model",
+            "--paraphrases",
+            "fixtures/instructions/paraphrases.json",
             "--out",
             &policy,
         ]),

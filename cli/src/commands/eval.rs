@@ -13,6 +13,8 @@
 //! - **Attention structure**: per layer and head, the text→vision entropy `H_l^(n)` of paper
 //!   §III-C (mean over text rows and over every step of every episode) against the uniform
 //!   maximum `ln L_v`, and the layers TVCache selects for reuse on these episodes.
+//! - **Depth**: how many reuse-layer sets eq. (4)'s constraints allow in this model (`K` layers
+//!   at least `d_min` apart) and how many distinct ones TVCache chose on these episodes.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -107,6 +109,32 @@ pub struct PolicyReport {
     /// Per task with held-out wordings (`--paraphrases`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub wording: Vec<WordingErrors>,
+    /// The reuse-layer sets the model allows and TVCache chose.
+    pub depth: DepthFacts,
+}
+
+/// How much choice entropy-guided layer selection (paper §III-D, eq. 4) has in this model, and
+/// how much of it TVCache used on the evaluated episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthFacts {
+    /// Decoder layers.
+    pub layers: usize,
+    /// `K`, the reuse layers per query (`RouterConfig::default()`).
+    pub k: usize,
+    /// `d_min`, their least distance.
+    pub d_min: usize,
+    /// Sets of `K` layers at least `d_min` apart (`SelectionConfig::feasible_sets`).
+    pub feasible_sets: u64,
+    /// TVCache's queries that chose a reuse-layer set (the first query of an episode computes
+    /// everything and chooses none).
+    pub queries: usize,
+    /// Distinct sets among them.
+    pub distinct_sets: usize,
+    /// The set chosen most often (the first in layer order on a tie) and the share of
+    /// `queries` that chose it.
+    pub most_chosen: Vec<usize>,
+    /// See `most_chosen`.
+    pub most_chosen_share: f64,
 }
 
 /// Per layer and head, the text→vision entropy summed over the evaluated queries.
@@ -344,6 +372,7 @@ pub fn evaluate(
     let records = session.replay(Method::TvCache, retention, None, || {})?;
     let mut chosen = vec![0usize; layers];
     let mut queries = 0usize;
+    let mut sets: BTreeMap<Vec<usize>, usize> = BTreeMap::new();
     for step in records.iter().flat_map(|r| &r.steps) {
         queries += 1;
         for &l in &step.reuse_layers {
@@ -351,7 +380,32 @@ pub fn evaluate(
                 *c += 1;
             }
         }
+        if !step.reuse_layers.is_empty() {
+            let mut set = step.reuse_layers.clone();
+            set.sort_unstable();
+            *sets.entry(set).or_default() += 1;
+        }
     }
+    let router = RouterConfig::default();
+    let selection = tvcache_layers::SelectionConfig::new(router.reuse_layers, router.d_min)
+        .context("RouterConfig::default()'s K and d_min")?;
+    let with_set: usize = sets.values().sum();
+    // The most frequent set; on a tie the first in layer order (max_by_key keeps the last).
+    let (most_chosen, most) = sets
+        .iter()
+        .rev()
+        .max_by_key(|(_, n)| **n)
+        .map_or((Vec::new(), 0), |(set, &n)| (set.clone(), n));
+    let depth = DepthFacts {
+        layers,
+        k: router.reuse_layers,
+        d_min: router.d_min,
+        feasible_sets: u64::try_from(selection.feasible_sets(layers)).unwrap_or(u64::MAX),
+        queries: with_set,
+        distinct_sets: sets.len(),
+        most_chosen,
+        most_chosen_share: most as f64 / with_set.max(1) as f64,
+    };
     Ok(PolicyReport {
         model: session.config.model.clone(),
         episodes: session.config.episodes.clone(),
@@ -364,6 +418,7 @@ pub fn evaluate(
             .map(|&c| c as f64 / queries.max(1) as f64)
             .collect(),
         wording,
+        depth,
     })
 }
 
@@ -461,5 +516,28 @@ pub fn markdown(r: &PolicyReport) -> String {
             r.reuse_layer_share.get(l).copied().unwrap_or(0.0)
         );
     }
+    let d = &r.depth;
+    let _ = writeln!(s, "\n## Depth: how much choice layer selection has\n");
+    let _ = writeln!(
+        s,
+        "TVCache reuses at K = {} layers pairwise at least d_min = {} apart (paper §III-D, \
+         eq. 4). In {} layers C({} − (K − 1)(d_min − 1), K) = {} such sets exist. Over the {} \
+         queries of the retention-{} replay that chose a set (an episode's first query chooses \
+         none), TVCache chose {} distinct sets; the most frequent, {{{}}}, in {:.1} % of them.",
+        d.k,
+        d.d_min,
+        d.layers,
+        d.layers,
+        d.feasible_sets,
+        d.queries,
+        r.retention,
+        d.distinct_sets,
+        d.most_chosen
+            .iter()
+            .map(usize::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
+        100.0 * d.most_chosen_share
+    );
     s
 }

@@ -1,6 +1,7 @@
 //! `tvcache train`: behaviour cloning of a policy on recorded episodes, resumable.
 //!
-//! Episodes recorded as failed (`success: false`) are skipped: they are no demonstrations.
+//! Episodes recorded as failed (`success: false`) are skipped: they are no demonstrations,
+//! unless their actions are an expert's labels (`"labels": "expert"`, DAgger's rollouts).
 //! Every frame of every other episode is a sample; its target is the expert's action chunk at the
 //! policy's control rate (`--control-hz`): with 80 Hz recordings and a 20 Hz policy, chunk step
 //! `k` of frame `t` is the action of frame `t + 4k`, so a model trained on 80 Hz frames predicts
@@ -32,7 +33,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use serde::{Deserialize, Serialize};
-use tvcache_episodes::Dataset;
+use tvcache_episodes::{Dataset, Labels};
 use tvcache_model::{Backend, OptimSettings, Sample, Trainer, TrainingData, Vla, q99_bounds};
 
 use crate::util::files::{write_file, write_json};
@@ -144,13 +145,16 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     let mut ds = Dataset::open(&args.episodes)?;
     // Behaviour cloning imitates demonstrations of the task: an episode recorded as failed
-    // (`success: false`, e.g. the expert timing out) is not one. Unmarked episodes are kept.
+    // (`success: false`, e.g. the expert timing out) is not one. Unmarked episodes are kept, and
+    // so are failed ones whose actions are an expert's labels (`"labels": "expert"`, DAgger's
+    // rollouts): the labels say what to do in the states the failing policy reached.
     let recorded = ds.episodes.len();
-    ds.episodes.retain(|e| e.success != Some(false));
+    ds.episodes
+        .retain(|e| e.success != Some(false) || e.labels == Labels::Expert);
     let failed = recorded - ds.episodes.len();
     if failed > 0 {
         eprintln!(
-            "{}: skipping {failed} episode(s) recorded with `success: false`",
+            "{}: skipping {failed} episode(s) recorded with `success: false` (and no expert labels)",
             args.episodes.display()
         );
     }

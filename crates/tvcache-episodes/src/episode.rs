@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use crate::episode_file::EPISODE_JSON;
 use crate::frame::{check_header, decode_rgb_into};
-use crate::{EpisodeError, EpisodeFile, frame_file_name};
+use crate::{EpisodeError, EpisodeFile, Labels, frame_file_name};
 
 /// One recorded episode whose `episode.json` is valid and whose frame files all exist with
 /// headers that match `image_size` (episode format v1).
@@ -37,6 +37,8 @@ pub struct Episode {
     pub seed: Option<u64>,
     /// Free-text provenance.
     pub source: Option<String>,
+    /// What the action rows are.
+    pub labels: Labels,
 }
 
 impl Episode {
@@ -237,6 +239,7 @@ impl EpisodeFile {
             success: self.success,
             seed: self.seed,
             source: self.source,
+            labels: self.labels.unwrap_or_default(),
         })
     }
 }
@@ -257,6 +260,7 @@ mod tests {
             proprio: None,
             cameras: (!cameras.is_empty()).then(|| cameras.iter().map(|c| c.to_string()).collect()),
             source: None,
+            labels: None,
         }
         .into_episode(Path::new("ep"), "t")
         .expect("valid")

@@ -49,6 +49,22 @@ pub struct EpisodeFile {
     /// Free-text provenance.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub source: Option<String>,
+    /// What the action rows are; absent means [`Labels::Executed`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub labels: Option<Labels>,
+}
+
+/// What an episode's action rows are (the optional `labels` field of `episode.json`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Labels {
+    /// `actions[t]` is what the recorded policy did after seeing frame `t` (the default).
+    #[default]
+    Executed,
+    /// `actions[t]` is an expert's label of the state at frame `t`, which another policy may
+    /// have visited and acted on differently (DAgger's aggregated episodes): a demonstration
+    /// even where the episode failed.
+    Expert,
 }
 
 impl EpisodeFile {
@@ -89,6 +105,7 @@ impl EpisodeFile {
             },
             cameras: raw.cameras.flatten(),
             source: raw.source.flatten(),
+            labels: raw.labels.flatten(),
         })
     }
 
@@ -411,6 +428,28 @@ mod tests {
     }
 
     #[test]
+    fn labels_are_executed_unless_marked_expert() {
+        let open = |json: &str| {
+            EpisodeFile::parse(json, Path::new("e.json"))
+                .and_then(|file| file.into_episode(Path::new("ep"), "folder"))
+                .map(|episode| episode.labels)
+        };
+        assert_eq!(open(VALID).expect("valid"), Labels::Executed);
+        let expert = open(&with("labels", Some("\"expert\""))).expect("valid");
+        assert_eq!(expert, Labels::Expert);
+        let executed = open(&with("labels", Some("\"executed\""))).expect("valid");
+        assert_eq!(executed, Labels::Executed);
+        let text = with("labels", Some("\"oracle\""));
+        let column = text.find("\"oracle\"").expect("value") + 8;
+        check(
+            &text,
+            Err(&format!(
+                "ep/episode.json: field \"labels\": unknown variant `oracle`, expected `executed` or `expert` at line 1 column {column}"
+            )),
+        );
+    }
+
+    #[test]
     fn json_errors_name_the_field_and_the_position() {
         // `"fps": "20"` sits on line 1 of the one-line text built by `with`.
         let text = with("fps", Some("\"20\""));
@@ -478,6 +517,7 @@ mod tests {
                     proprio: (proprio > 0).then_some(p),
                     cameras: flag.then(|| vec!["corner".to_owned(), "wrist".to_owned()]),
                     source: None,
+                    labels: flag.then_some(Labels::Expert),
                 })
         })
     }

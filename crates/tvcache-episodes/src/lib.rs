@@ -30,7 +30,7 @@ mod writer;
 
 pub use dataset::Dataset;
 pub use episode::Episode;
-pub use episode_file::{EPISODE_JSON, EpisodeFile};
+pub use episode_file::{EPISODE_JSON, EpisodeFile, Labels};
 pub use error::EpisodeError;
 pub use frame::frame_file_name;
 pub use limits::MAX_IMAGE_SIDE;

@@ -79,6 +79,7 @@ pub(crate) struct RawFile {
     pub(crate) proprio: Option<Option<Vec<Vec<Cell>>>>,
     pub(crate) cameras: Option<Option<Vec<String>>>,
     pub(crate) source: Option<Option<String>>,
+    pub(crate) labels: Option<Option<crate::Labels>>,
 }
 
 impl<'de> Deserialize<'de> for RawFile {
@@ -110,6 +111,7 @@ impl<'de> Visitor<'de> for RawFileVisitor {
                 "proprio" => field(&mut map, "proprio", &mut raw.proprio)?,
                 "cameras" => field(&mut map, "cameras", &mut raw.cameras)?,
                 "source" => field(&mut map, "source", &mut raw.source)?,
+                "labels" => field(&mut map, "labels", &mut raw.labels)?,
                 _ => {
                     map.next_value::<IgnoredAny>()?;
                 }

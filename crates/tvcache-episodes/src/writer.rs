@@ -99,6 +99,7 @@ pub(crate) fn episode_json(file: &EpisodeFile) -> Result<String, serde_json::Err
         proprio,
         cameras,
         source,
+        labels,
     } = file;
     let mut fields: Vec<(&str, String)> = vec![
         ("instruction", to_string(instruction)?),
@@ -123,6 +124,9 @@ pub(crate) fn episode_json(file: &EpisodeFile) -> Result<String, serde_json::Err
     }
     if let Some(source) = source {
         fields.push(("source", to_string(source)?));
+    }
+    if let Some(labels) = labels {
+        fields.push(("labels", to_string(labels)?));
     }
     let body: Vec<String> = fields
         .iter()
@@ -195,6 +199,7 @@ mod tests {
             proprio: None,
             cameras: None,
             source: None,
+            labels: None,
         };
         // f32 0.1 is written as 0.1, not as its f64 widening 0.10000000149011612; serde_json
         // writes 1e30 as 1e+30.

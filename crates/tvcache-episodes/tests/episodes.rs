@@ -53,6 +53,7 @@ fn file(t: usize, cameras: &[&str]) -> EpisodeFile {
         proprio: Some((0..t).map(|i| vec![i as f32 * 0.1]).collect()),
         cameras: (!cameras.is_empty()).then(|| cameras.iter().map(|c| c.to_string()).collect()),
         source: Some("test".to_owned()),
+        labels: None,
     }
 }
 

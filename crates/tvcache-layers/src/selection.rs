@@ -40,6 +40,32 @@ impl SelectionConfig {
         (self.k - 1).saturating_mul(self.d_min).saturating_add(1)
     }
 
+    /// How many sets eq. (4)'s constraints allow in a model of `layers` layers: `K` layers out
+    /// of `layers`, pairwise at least `d_min` apart. Removing the `d_min − 1` layers that must
+    /// follow each of the first `K − 1` chosen ones maps these sets one to one onto the
+    /// `K`-subsets of `layers − (K − 1)(d_min − 1)` layers, so the count is
+    /// `C(layers − (K − 1)(d_min − 1), K)` (0 where the model is too shallow), saturated at
+    /// `u128::MAX`.
+    pub fn feasible_sets(&self, layers: usize) -> u128 {
+        let spare = (self.k - 1).saturating_mul(self.d_min - 1);
+        let Some(n) = layers.checked_sub(spare) else {
+            return 0;
+        };
+        if self.k > n {
+            return 0;
+        }
+        // C(n, k) as a running product; each partial product C(n − k + i, i) is an integer.
+        let mut count: u128 = 1;
+        for i in 1..=self.k as u128 {
+            let factor = (n - self.k) as u128 + i;
+            count = match count.checked_mul(factor) {
+                Some(c) => c / i,
+                None => return u128::MAX,
+            };
+        }
+        count
+    }
+
     /// Checks that the constraints can be met in a model of `layers` layers.
     fn check_fits(&self, layers: usize) -> Result<(), LayersError> {
         let needed = self.layers_needed();
@@ -213,6 +239,39 @@ mod tests {
 
     fn config(k: usize, d_min: usize) -> SelectionConfig {
         SelectionConfig::new(k, d_min).expect("valid config")
+    }
+
+    /// Every `k`-subset of `0..layers` with pairwise distance `≥ d_min`, counted one by one.
+    fn enumerate(layers: usize, k: usize, d_min: usize) -> u128 {
+        fn extend(from: usize, left: usize, layers: usize, d_min: usize) -> u128 {
+            if left == 0 {
+                return 1;
+            }
+            (from..layers)
+                .map(|l| extend(l + d_min, left - 1, layers, d_min))
+                .sum()
+        }
+        extend(0, k, layers, d_min)
+    }
+
+    #[test]
+    fn feasible_sets_count_every_set_the_constraints_allow() {
+        for layers in 0..=16 {
+            for k in 1..=5 {
+                for d_min in 1..=4 {
+                    assert_eq!(
+                        config(k, d_min).feasible_sets(layers),
+                        enumerate(layers, k, d_min),
+                        "layers {layers}, k {k}, d_min {d_min}"
+                    );
+                }
+            }
+        }
+        // The depths the policy reports quote (K = 4, d_min = 2).
+        let paper = SelectionConfig::default();
+        assert_eq!(paper.feasible_sets(8), 5);
+        assert_eq!(paper.feasible_sets(24), 5985);
+        assert_eq!(paper.feasible_sets(32), 23751);
     }
 
     /// Greedy, exact optimum and the paper's solver with its stall flag, all by hand.
