@@ -267,7 +267,6 @@ pub fn evaluate(
         let constant: Vec<f32> = mean.iter().map(|m| (m / count as f64) as f32).collect();
         let wordings = wordings_of(task.as_str());
         let mut per_wording = vec![0.0f64; wordings.len()];
-        let mut recorded = 0.0f64;
         let mut e = TaskErrors {
             task: task.clone(),
             episodes: idx.len(),
@@ -311,7 +310,6 @@ pub fn evaluate(
                     per_wording[w] += mae(&reworded, expert);
                     bar.inc(1);
                 }
-                recorded += mae(&mine, expert);
                 e.frames += 1;
                 e.policy += mae(&mine, expert);
                 e.constant += mae(&constant, expert);
@@ -325,7 +323,7 @@ pub fn evaluate(
                 task: task.clone(),
                 wordings: wordings.len(),
                 frames: e.frames,
-                recorded: recorded / n,
+                recorded: e.policy / n,
                 held_out: per_wording.iter().sum::<f64>() / (n * wordings.len() as f64),
                 worst: per_wording.iter().fold(0.0f64, |m, &x| m.max(x / n)),
             });
