@@ -35,12 +35,14 @@ seed must lie in 400..999: below is where this project's recorded training and r
 lives (100..329 so far), from 1000 up the closed-loop evaluation
 (``tools/eval_metaworld.py``), so a DAgger rollout never shares a seed with either.
 
-Resumable: ``WORK/dagger.json`` holds the configuration (a different one is refused); an
+Resumable: ``WORK/dagger.json`` holds the configuration (a different one is refused, except
+the fine-tuning budget ``--train-steps``/``--lr``/``--warmup``, which applies to the rounds
+not yet trained and is recorded per round); an
 episode directory holding ``episode.json`` is complete (it is written last) and is not rolled
 out again; a round's training continues with ``--resume`` from its newest checkpoint; a round
 whose ``WORK/train_<r>/model/`` exists is done. ``WORK/rounds.jsonl`` gets one line per round:
 the rollout's successes per task (the previous policy, on that round's seeds), frames added,
-training wall time. Kill it at any point and run the same command again.
+the fine-tuning budget and its wall time. Kill it at any point and run the same command again.
 
 Set-up: the closed-loop evaluator's environment (``tools/requirements-eval.txt``):
 
@@ -73,10 +75,12 @@ SEED_MIN, SEED_MAX = 400, 999
 AFTER_SUCCESS_TICKS = round(rec.AFTER_SUCCESS_SECONDS * ev.POLICY_HZ)  # as the recorder
 HORIZON_TICKS = ev.HORIZON // ev.ACTION_REPEAT
 REPO = Path(__file__).resolve().parent.parent
-# Fields of dagger.json that must not change between invocations on one --work.
+# Fields of dagger.json that must not change between invocations on one --work. The
+# fine-tuning budget (--train-steps, --lr, --warmup) may: it applies to the rounds not yet
+# trained, and rounds.jsonl records what each round used.
 CONFIG_FIELDS = ("model", "expert_data", "tasks", "episodes_per_task", "seed_start",
-                 "query_every", "camera", "beta", "train_steps", "lr", "warmup",
-                 "checkpoint_every", "batch_size", "paraphrases", "seed")
+                 "query_every", "camera", "beta", "checkpoint_every", "batch_size",
+                 "paraphrases", "seed")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -153,9 +157,6 @@ def config_of(a: argparse.Namespace) -> dict:
         "query_every": a.query_every,
         "camera": a.camera,
         "beta": a.beta,
-        "train_steps": a.train_steps,
-        "lr": a.lr,
-        "warmup": a.warmup,
         "checkpoint_every": a.checkpoint_every,
         "batch_size": a.batch_size,
         "paraphrases": None if a.paraphrases is None else str(a.paraphrases.resolve()),
@@ -399,6 +400,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         model, seconds = train(args, r, model, episodes, args.work)
         if r not in logged:
+            summary["train"] = {"steps": args.train_steps, "lr": args.lr,
+                                "warmup": args.warmup}
             summary["train_seconds"] = round(seconds, 1)
             summary["model"] = str(model)
             with open(log, "a", encoding="utf-8") as f:

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{scratch, stderr, tvcache};
+use common::{root, scratch, stderr, tvcache};
 
 const TINY: [&str; 10] = [
     "--layers",
@@ -410,5 +410,56 @@ fn train_init_starts_from_a_trained_policy_and_keeps_its_bounds() {
         stderr(&o)
     );
     assert!(!wrong.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Copies `src` (an episode directory) to `dst`.
+fn copy_episode(src: &std::path::Path, dst: &std::path::Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for entry in std::fs::read_dir(src).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), dst.join(entry.file_name())).unwrap();
+    }
+}
+
+/// `tvcache eval --json` of the bundled model on `episodes`: the report's reach-v3 row.
+fn reach_row(episodes: &std::path::Path) -> serde_json::Value {
+    let o = tvcache(&["eval", "--episodes", episodes.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    report["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["task"] == "reach-v3")
+        .unwrap()
+        .clone()
+}
+
+/// The image-dependence measurement shows the policy the task's other episode's picture: two
+/// copies of one episode give no change at all, two different episodes a change; a task with
+/// one episode has no such measurement.
+#[test]
+fn eval_image_swap_uses_the_other_episodes_picture() {
+    let dir = scratch("eval-image-swap");
+    let src = &root().join("fixtures/episodes/reach");
+    copy_episode(&src.join("ep_100"), &dir.join("same/a"));
+    copy_episode(&src.join("ep_100"), &dir.join("same/b"));
+    let same = reach_row(&dir.join("same"));
+    assert_eq!(same["image_swap_change"].as_f64(), Some(0.0), "{same}");
+    assert_eq!(same["image_swap_error"], same["policy"], "{same}");
+
+    let two = reach_row(src);
+    let change = two["image_swap_change"].as_f64().unwrap();
+    assert!(change > 0.0, "{two}");
+    assert_ne!(two["image_swap_error"], two["policy"], "{two}");
+
+    copy_episode(&src.join("ep_100"), &dir.join("one/a"));
+    let one = reach_row(&dir.join("one"));
+    assert!(one["image_swap_change"].is_null(), "{one}");
+    let o = tvcache(&["eval", "--episodes", dir.join("one").to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(text.contains("| – | – | – |"), "{text}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -7,6 +7,11 @@
 //!   between training and evaluation data).
 //! - **Instruction sensitivity**: the same frames with the next task's instruction (tasks in
 //!   dataset order, cyclically): how far the predicted actions move, and the action error then.
+//! - **Image dependence**: the same frames' state and instruction with the image of another
+//!   episode of the same task at the same step (the task's next episode, cyclically; its last
+//!   frame past its end): how far the predicted actions move, and the action error then. A
+//!   policy that reads object and goal positions from the picture errs more; one that predicts
+//!   from the state alone does not notice. Needs two episodes of the task.
 //! - **Wording** (`--paraphrases FILE`): the same frames with each held-out wording of their
 //!   task's instruction (the file's `held_out` lists, never trained on): the action error then,
 //!   against that under the recorded instruction.
@@ -87,6 +92,13 @@ pub struct TaskErrors {
     pub swap_change: f64,
     /// With the next task's instruction: the action error.
     pub swap_error: f64,
+    /// With another episode's image of the same task: the mean absolute change of the
+    /// predicted action (none for a task with one episode).
+    #[serde(default)]
+    pub image_swap_change: Option<f64>,
+    /// With another episode's image of the same task: the action error.
+    #[serde(default)]
+    pub image_swap_error: Option<f64>,
 }
 
 /// The whole report.
@@ -229,7 +241,7 @@ pub fn evaluate(
         .iter()
         .map(|(task, idx)| {
             let frames: usize = idx.iter().map(|&i| ds.episodes[i].len()).sum();
-            frames * wordings_of(task.as_str()).len()
+            frames * (wordings_of(task.as_str()).len() + usize::from(idx.len() > 1))
         })
         .sum();
     let bar = crate::util::progress::bar(session.queries() as u64 * 2 + extra as u64, "evaluating");
@@ -275,9 +287,14 @@ pub fn evaluate(
             constant: 0.0,
             swap_change: 0.0,
             swap_error: 0.0,
+            image_swap_change: None,
+            image_swap_error: None,
         };
-        for &i in idx {
+        let (mut image_change, mut image_error) = (0.0f64, 0.0f64);
+        for (k, &i) in idx.iter().enumerate() {
             let ep = &ds.episodes[i];
+            // The task's next episode, whose picture replaces this one's (none if alone).
+            let donor = (idx.len() > 1).then(|| &ds.episodes[idx[(k + 1) % idx.len()]]);
             for t in 0..ep.len() {
                 let pixels = query_frames(ep, t, model)?;
                 let frames = as_frames(&pixels, model)?;
@@ -300,6 +317,22 @@ pub fn evaluate(
                 );
                 bar.inc(1);
                 let expert = &ep.actions[t];
+                if let Some(donor) = donor {
+                    let pixels = query_frames(donor, t.min(donor.len() - 1), model)?;
+                    let frames = as_frames(&pixels, model)?;
+                    swap_session.reset();
+                    let seen = first_action(
+                        swap_session
+                            .step(&tvcache_runtime::Observation {
+                                frames: &frames,
+                                ..obs
+                            })?
+                            .actions,
+                    );
+                    image_change += mae(&seen, &mine);
+                    image_error += mae(&seen, expert);
+                    bar.inc(1);
+                }
                 for (w, instruction) in wordings.iter().enumerate() {
                     swap_session.reset();
                     let reworded = first_action(
@@ -316,6 +349,10 @@ pub fn evaluate(
                 e.swap_change += mae(&theirs, &mine);
                 e.swap_error += mae(&theirs, expert);
             }
+        }
+        if idx.len() > 1 {
+            e.image_swap_change = Some(image_change);
+            e.image_swap_error = Some(image_error);
         }
         if !wordings.is_empty() {
             let n = e.frames.max(1) as f64;
@@ -339,7 +376,12 @@ pub fn evaluate(
         constant: 0.0,
         swap_change: 0.0,
         swap_error: 0.0,
+        image_swap_change: None,
+        image_swap_error: None,
     };
+    // Overall image dependence: over the frames of the tasks that have it.
+    let mut image_frames = 0usize;
+    let (mut image_change, mut image_error) = (0.0f64, 0.0f64);
     for r in &mut rows {
         overall.episodes += r.episodes;
         overall.frames += r.frames;
@@ -352,6 +394,17 @@ pub fn evaluate(
         r.constant /= n;
         r.swap_change /= n;
         r.swap_error /= n;
+        if let (Some(c), Some(e)) = (r.image_swap_change, r.image_swap_error) {
+            image_frames += r.frames;
+            image_change += c;
+            image_error += e;
+            r.image_swap_change = Some(c / n);
+            r.image_swap_error = Some(e / n);
+        }
+    }
+    if image_frames > 0 {
+        overall.image_swap_change = Some(image_change / image_frames as f64);
+        overall.image_swap_error = Some(image_error / image_frames as f64);
     }
     let n = overall.frames.max(1) as f64;
     overall.policy /= n;
@@ -439,17 +492,19 @@ pub fn markdown(r: &PolicyReport) -> String {
         s,
         "Mean absolute error of the first action of each chunk, robot units, every dimension. \
          Constant: the per-task mean action of these episodes. Swapped: the same frames with \
-         the next task's instruction.\n"
+         the next task's instruction. Other image: the same state and instruction with the \
+         image of the task's next episode at the same step (– for a task with one episode); \
+         a policy that ignores the picture hardly notices.\n"
     );
     let _ = writeln!(
         s,
-        "| task | episodes | frames | policy | constant | policy / constant | swapped: change | swapped: error |"
+        "| task | episodes | frames | policy | constant | policy / constant | swapped: change | swapped: error | other image: change | other image: error | other image / policy |"
     );
-    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for t in &r.tasks {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.4} |",
+            "| {} | {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.4} | {} | {} | {} |",
             t.task,
             t.episodes,
             t.frames,
@@ -457,7 +512,12 @@ pub fn markdown(r: &PolicyReport) -> String {
             t.constant,
             t.policy / t.constant.max(1e-12),
             t.swap_change,
-            t.swap_error
+            t.swap_error,
+            t.image_swap_change
+                .map_or("–".into(), |v| format!("{v:.4}")),
+            t.image_swap_error.map_or("–".into(), |v| format!("{v:.4}")),
+            t.image_swap_error
+                .map_or("–".into(), |v| format!("{:.2}", v / t.policy.max(1e-12))),
         );
     }
     if !r.wording.is_empty() {
