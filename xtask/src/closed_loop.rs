@@ -32,6 +32,9 @@ const TASKS: [&str; 6] = [
 pub struct ClosedLoopArgs {
     /// Episodes per task and cell (the issue's minimum: 10).
     pub episodes_per_task: usize,
+    /// Episodes per task of the Vanilla cell, the reference every other cell is read against
+    /// (at least `episodes_per_task`; default: the same).
+    pub vanilla_episodes_per_task: Option<usize>,
     /// First seed; the driver refuses seeds this project records with (below 1000).
     pub seed_start: usize,
     /// Actions executed per query (the driver's default: 4, half the chunk).
@@ -53,6 +56,7 @@ impl ClosedLoopArgs {
     pub fn parse(root: &Path, args: &[&str]) -> Result<ClosedLoopArgs> {
         let mut a = ClosedLoopArgs {
             episodes_per_task: 10,
+            vanilla_episodes_per_task: None,
             seed_start: 1000,
             query_every: 4,
             max_env_steps: 500,
@@ -80,6 +84,7 @@ impl ClosedLoopArgs {
             };
             match flag {
                 "--episodes-per-task" => a.episodes_per_task = number()?,
+                "--vanilla-episodes-per-task" => a.vanilla_episodes_per_task = Some(number()?),
                 "--seed-start" => a.seed_start = number()?,
                 "--query-every" => a.query_every = number()?,
                 "--max-env-steps" => a.max_env_steps = number()?,
@@ -97,7 +102,23 @@ impl ClosedLoopArgs {
                 _ => bail!("unknown flag {flag:?}"),
             }
         }
+        if let Some(v) = a.vanilla_episodes_per_task
+            && v < a.episodes_per_task
+        {
+            bail!(
+                "--vanilla-episodes-per-task: {v} is fewer than --episodes-per-task {}",
+                a.episodes_per_task
+            );
+        }
         Ok(a)
+    }
+
+    /// Episodes per task that make `method`'s cell complete.
+    pub fn per_task(&self, method: &str) -> usize {
+        match self.vanilla_episodes_per_task {
+            Some(v) if method == "vanilla" => v,
+            _ => self.episodes_per_task,
+        }
     }
 
     fn shard_name(&self) -> String {
@@ -132,9 +153,55 @@ impl Cell {
     }
 }
 
+/// The files of a model directory that decide what it computes.
+const MODEL_FILES: [&str; 4] = [
+    "config.json",
+    "vla.json",
+    "tokenizer.json",
+    "model.safetensors",
+];
+
+/// FNV-1a (64 bit) over the name and bytes of each of [`MODEL_FILES`] in `model`, in hex: an
+/// identity of the policy, not a security measure.
+fn model_digest(model: &Path) -> Result<String> {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for name in MODEL_FILES {
+        let path = model.join(name);
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        for &b in name.as_bytes().iter().chain(&[0u8]).chain(&bytes) {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    Ok(format!("{h:016x}"))
+}
+
+/// Records the bundled policy's digest in `work/model.txt`, or refuses a work directory whose
+/// episodes were run with another policy (its cells would mix two policies' results).
+fn check_model(root: &Path, work: &Path, report_only: bool) -> Result<()> {
+    let digest = model_digest(&root.join("fixtures").join("model"))?;
+    let path = work.join("model.txt");
+    match std::fs::read_to_string(&path) {
+        Ok(saved) if saved.trim() == digest => Ok(()),
+        Ok(saved) => bail!(
+            "{}: its episodes were run with another fixtures/model (digest {}, now {digest}); \
+             pass another --work",
+            path.display(),
+            saved.trim()
+        ),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && !report_only => {
+            std::fs::create_dir_all(work)?;
+            std::fs::write(&path, format!("{digest}\n"))
+                .with_context(|| format!("writing {}", path.display()))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
 /// Runs the closed-loop sweep (unless `report_only`) and writes the tables.
 pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
     let bin = args.work.join("bin").join("tvcache");
+    check_model(root, &args.work, args.report_only)?;
     if !args.report_only {
         check_python(&args.python)?;
         // One build, copied: the cells all run the same binary even if the tree is rebuilt
@@ -173,7 +240,7 @@ pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
         for (i, cell) in cells.iter().enumerate() {
             let path = cells_dir.join(cell.file_name());
             let done = episodes(&path)?.len();
-            let wanted = TASKS.len() * args.episodes_per_task;
+            let wanted = TASKS.len() * args.per_task(&cell.method);
             if done >= wanted {
                 eprintln!(
                     "[{}/{}] {} r={}: done",
@@ -317,7 +384,10 @@ fn run_cell(root: &Path, bin: &Path, args: &ClosedLoopArgs, cell: &Cell, out: &P
         .arg("tools/eval_metaworld.py")
         .args(["--port", &port.to_string()])
         .args(tasks)
-        .args(["--episodes-per-task", &args.episodes_per_task.to_string()])
+        .args([
+            "--episodes-per-task",
+            &args.per_task(&cell.method).to_string(),
+        ])
         .args(["--seed-start", &args.seed_start.to_string()])
         .args(["--query-every", &args.query_every.to_string()])
         .args(["--max-env-steps", &args.max_env_steps.to_string()])
@@ -545,10 +615,10 @@ fn interval_text(k: usize, n: usize) -> String {
     )
 }
 
-fn complete(rows: &[Row], args: &ClosedLoopArgs) -> usize {
-    rows.iter()
-        .filter(|r| r.tasks.iter().all(|&(_, n)| n >= args.episodes_per_task))
-        .count()
+/// Whether every task of the row has the episodes its cell needs.
+fn is_complete(r: &Row, args: &ClosedLoopArgs) -> bool {
+    let need = args.per_task(&r.cell.method);
+    r.tasks.iter().all(|&(_, n)| n >= need)
 }
 
 fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
@@ -592,10 +662,7 @@ fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
     }
     // The rank correlation over the cells that ran every episode: a cell still running (or
     // never run) has no success rate to rank.
-    let done: Vec<&Row> = rows
-        .iter()
-        .filter(|r| r.tasks.iter().all(|&(_, n)| n >= args.episodes_per_task))
-        .collect();
+    let done: Vec<&Row> = rows.iter().filter(|r| is_complete(r, args)).collect();
     let closed: Vec<f64> = done.iter().map(|r| r.success()).collect();
     let proxy: Vec<f64> = done.iter().map(|r| r.cell.proxy).collect();
     let fidelity: Vec<f64> = done.iter().map(|r| r.cell.fidelity).collect();
@@ -605,13 +672,27 @@ fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
             |t| format!("{t:.3}"),
         )
     };
+    let seeds = |n: usize| format!("seeds {}–{}", args.seed_start, args.seed_start + n - 1);
+    let vanilla = args.per_task("vanilla");
+    let counts = if vanilla == args.episodes_per_task {
+        format!(
+            "{} episodes per task each: {}",
+            args.episodes_per_task,
+            seeds(args.episodes_per_task)
+        )
+    } else {
+        format!(
+            "{} episodes per task each, {}; vanilla {}, {}",
+            args.episodes_per_task,
+            seeds(args.episodes_per_task),
+            vanilla,
+            seeds(vanilla)
+        )
+    };
     s += &format!(
-        "\n- Cells complete: {} of {} ({} episodes per task each: seeds {}–{}).\n",
-        complete(rows, args),
+        "\n- Cells complete: {} of {} ({counts}).\n",
+        done.len(),
         rows.len(),
-        args.episodes_per_task,
-        args.seed_start,
-        args.seed_start + args.episodes_per_task - 1
     );
     s += &format!(
         "- Kendall τ_b across the {} complete cells between the open-loop proxy and closed-loop success: {}; between fidelity and closed-loop success: {}.\n",
@@ -784,7 +865,89 @@ mod tests {
         assert!(md.contains("Cells complete: 3 of 4"), "{md}");
         let csv = std::fs::read_to_string(out.join("closed_loop.csv")).expect("csv");
         assert!(csv.starts_with("# generated by `cargo xtask closed-loop`"));
+        // Vanilla asked for three episodes per task: its two leave it incomplete.
+        let args = ClosedLoopArgs::parse(
+            Path::new("/r"),
+            &[
+                "--episodes-per-task",
+                "2",
+                "--vanilla-episodes-per-task",
+                "3",
+            ],
+        )
+        .expect("args");
+        report(&work, &out, &args).expect("report");
+        let md = std::fs::read_to_string(out.join("closed_loop.md")).expect("md");
+        assert!(
+            md.contains("Cells complete: 2 of 4 (2 episodes per task each, seeds 1000–1001; vanilla 3, seeds 1000–1002)"),
+            "{md}"
+        );
+        assert!(md.contains("across the 2 complete cells"), "{md}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_work_directory_keeps_to_one_policy() {
+        let dir = std::env::temp_dir().join(format!("xtask-model-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let model = dir.join("root/fixtures/model");
+        std::fs::create_dir_all(&model).expect("dir");
+        for name in MODEL_FILES {
+            std::fs::write(model.join(name), name).expect("write");
+        }
+        let (root, work) = (dir.join("root"), dir.join("work"));
+        // Report-only on a work directory that predates the record: nothing to compare.
+        check_model(&root, &work, true).expect("no record yet");
+        assert!(!work.join("model.txt").exists());
+        check_model(&root, &work, false).expect("recorded");
+        check_model(&root, &work, true).expect("same policy");
+        let first = model_digest(&model).expect("digest");
+        // One byte of the weights changed: another policy.
+        std::fs::write(model.join("model.safetensors"), "model.safetensorz").expect("write");
+        let second = model_digest(&model).expect("digest");
+        assert_ne!(first, second);
+        for report_only in [false, true] {
+            let e = check_model(&root, &work, report_only).expect_err("another policy");
+            assert!(
+                e.to_string().contains(&format!(
+                    "model.txt: its episodes were run with another fixtures/model (digest {first}, now {second})"
+                )),
+                "{e}"
+            );
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn vanilla_can_run_more_episodes_than_the_other_cells() {
+        let root = Path::new("/r");
+        let a = ClosedLoopArgs::parse(
+            root,
+            &[
+                "--episodes-per-task",
+                "10",
+                "--vanilla-episodes-per-task",
+                "20",
+            ],
+        )
+        .expect("valid");
+        assert_eq!((a.per_task("vanilla"), a.per_task("tvcache")), (20, 10));
+        let same = ClosedLoopArgs::parse(root, &["--episodes-per-task", "4"]).expect("valid");
+        assert_eq!(same.per_task("vanilla"), 4);
+        let e = ClosedLoopArgs::parse(
+            root,
+            &[
+                "--episodes-per-task",
+                "10",
+                "--vanilla-episodes-per-task",
+                "5",
+            ],
+        )
+        .expect_err("fewer");
+        assert_eq!(
+            e.to_string(),
+            "--vanilla-episodes-per-task: 5 is fewer than --episodes-per-task 10"
+        );
     }
 
     #[test]

@@ -25,7 +25,7 @@ fn main() -> ExitCode {
         }
         _ => {
             eprintln!(
-                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer | cargo xtask closed-loop [--episodes-per-task N] [--seed-start S] [--query-every Q] [--max-env-steps H] [--shard I/N] [--python PATH] [--work DIR] [--report-only]"
+                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer | cargo xtask closed-loop [--episodes-per-task N] [--vanilla-episodes-per-task M] [--seed-start S] [--query-every Q] [--max-env-steps H] [--shard I/N] [--python PATH] [--work DIR] [--report-only]"
             );
             return ExitCode::from(2);
         }
