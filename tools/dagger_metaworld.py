@@ -400,8 +400,10 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         model, seconds = train(args, r, model, episodes, args.work)
         if r not in logged:
-            summary["train"] = {"steps": args.train_steps, "lr": args.lr,
-                                "warmup": args.warmup}
+            # The budget the round was trained with, as tvcache train recorded it (an earlier
+            # invocation, with other flags, may have trained it).
+            optim = json.loads((model.parent / "train.json").read_text(encoding="utf-8"))["optim"]
+            summary["train"] = {k: optim[k] for k in ("steps", "lr", "warmup")}
             summary["train_seconds"] = round(seconds, 1)
             summary["model"] = str(model)
             with open(log, "a", encoding="utf-8") as f:
