@@ -461,5 +461,28 @@ fn eval_image_swap_uses_the_other_episodes_picture() {
     assert!(o.status.success(), "{}", stderr(&o));
     let text = String::from_utf8(o.stdout).unwrap();
     assert!(text.contains("| – | – | – |"), "{text}");
+
+    // Reach with two episodes beside push with one: reach has the measurement, the overall row
+    // does not (it would set an error over reach's frames against one over both tasks').
+    copy_episode(&src.join("ep_100"), &dir.join("mixed/reach/a"));
+    copy_episode(&src.join("ep_101"), &dir.join("mixed/reach/b"));
+    copy_episode(
+        &root().join("fixtures/episodes/push/ep_100"),
+        &dir.join("mixed/push/a"),
+    );
+    let mixed = dir.join("mixed");
+    assert!(reach_row(&mixed)["image_swap_change"].is_number());
+    let o = tvcache(&["eval", "--episodes", mixed.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let overall = report["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["task"] == "overall")
+        .unwrap()
+        .clone();
+    assert!(overall["image_swap_change"].is_null(), "{overall}");
+    assert!(overall["image_swap_error"].is_null(), "{overall}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -379,7 +379,8 @@ pub fn evaluate(
         image_swap_change: None,
         image_swap_error: None,
     };
-    // Overall image dependence: over the frames of the tasks that have it.
+    // Overall image dependence: only when every task has it, so the ratio to the overall policy
+    // error compares the same frames.
     let mut image_frames = 0usize;
     let (mut image_change, mut image_error) = (0.0f64, 0.0f64);
     for r in &mut rows {
@@ -402,7 +403,7 @@ pub fn evaluate(
             r.image_swap_error = Some(e / n);
         }
     }
-    if image_frames > 0 {
+    if image_frames > 0 && image_frames == overall.frames {
         overall.image_swap_change = Some(image_change / image_frames as f64);
         overall.image_swap_error = Some(image_error / image_frames as f64);
     }
