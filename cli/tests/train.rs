@@ -94,6 +94,50 @@ fn train_writes_a_loadable_model_and_a_resumed_run_gives_the_same_curve() {
     }
     let full = losses(&straight.join("loss.csv"));
     assert_eq!(full.len(), 6);
+    // The policy normalises its proprio with the episodes' 1st and 99th percentiles, one
+    // pair per recorded value, inside the recorded range.
+    let vla = json(&straight.join("model/vla.json"));
+    let (low, high) = (
+        vla["proprio_low"].as_array().unwrap(),
+        vla["proprio_high"].as_array().unwrap(),
+    );
+    assert_eq!((low.len(), high.len()), (4, 4), "{vla}");
+    let rows: Vec<Vec<f64>> = ["ep_100", "ep_101"]
+        .iter()
+        .flat_map(|e| {
+            let ep = json(
+                &root()
+                    .join("fixtures/episodes/reach")
+                    .join(e)
+                    .join("episode.json"),
+            );
+            ep["proprio"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|r| {
+                    r.as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|v| v.as_f64().unwrap())
+                        .collect()
+                })
+                .collect::<Vec<Vec<f64>>>()
+        })
+        .collect();
+    for d in 0..4 {
+        let column = rows.iter().map(|r| r[d]);
+        let (min, max) = column
+            .clone()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+                (a.min(v), b.max(v))
+            });
+        let (l, h) = (low[d].as_f64().unwrap(), high[d].as_f64().unwrap());
+        assert!(
+            min - 1e-6 <= l && l <= h && h <= max + 1e-6,
+            "dim {d}: {l}..{h} in {min}..{max}"
+        );
+    }
 
     // A second run into the same directory is refused, not silently merged.
     let again = train(straight.to_str().unwrap(), "6", &[]);

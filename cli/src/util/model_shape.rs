@@ -4,7 +4,7 @@
 use anyhow::{Result, bail};
 use clap::Args;
 use tvcache_episodes::Dataset;
-use tvcache_model::{HfLlamaConfig, LlamaConfig, Tokenizer, Vla, VlaConfig};
+use tvcache_model::{HfLlamaConfig, LlamaConfig, Tokenizer, Vla, VlaConfig, q99_proprio_bounds};
 use tvcache_types::VisualGrid;
 
 /// The size of a policy; its inputs and outputs come from the episodes.
@@ -153,6 +153,7 @@ pub fn random_model<'a>(
         proprio_dim: p,
         action_bounds: Some(bounds.unwrap_or((lo, hi))),
         gripper_dim: shape.gripper_dim,
+        proprio_bounds: q99_proprio_bounds(ds, p)?,
     };
     if shape.chunk == 0 {
         bail!("--chunk: 0 must be positive");

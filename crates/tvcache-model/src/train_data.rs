@@ -181,7 +181,7 @@ impl TrainingData {
                         expected: format!("{} values", model.config().proprio_dim),
                     });
                 };
-                p.extend(&rows[s.frame]);
+                p.extend(model.normalize_proprio(&rows[s.frame]));
             }
             batch.targets.extend(&self.targets[s.episode][s.frame]);
         }
@@ -205,6 +205,38 @@ pub fn q99_bounds(ds: &Dataset) -> (Vec<f32>, Vec<f32>) {
         high.push(tvcache_types::stats::quantile(&v, 0.99).unwrap_or(1.0) as f32);
     }
     (low, high)
+}
+
+/// Each proprio dimension's 1st and 99th percentile over every frame of `ds` (the same
+/// "BOUNDS_Q99" rule, which OpenVLA-OFT also applies to proprio); `None` when no episode has
+/// proprio. Episodes whose rows are not `width` values long are an error naming the episode.
+pub fn q99_proprio_bounds(
+    ds: &Dataset,
+    width: usize,
+) -> Result<Option<crate::vla_config::Bounds>, ModelError> {
+    let mut columns: Vec<Vec<f64>> = vec![Vec::new(); width];
+    for ep in &ds.episodes {
+        for row in ep.proprio.iter().flatten() {
+            if row.len() != width {
+                return Err(ModelError::Shape {
+                    what: "proprio",
+                    got: format!("{} values in {}", row.len(), ep.dir.display()),
+                    expected: format!("{width} values, as in the first episode"),
+                });
+            }
+            for (c, &v) in columns.iter_mut().zip(row) {
+                c.push(f64::from(v));
+            }
+        }
+    }
+    if width == 0 || columns[0].is_empty() {
+        return Ok(None);
+    }
+    let q = |c: &[f64], p: f64| tvcache_types::stats::quantile(c, p).unwrap_or(0.0) as f32;
+    Ok(Some((
+        columns.iter().map(|c| q(c, 0.01)).collect(),
+        columns.iter().map(|c| q(c, 0.99)).collect(),
+    )))
 }
 
 /// Fisher–Yates with `rng`.

@@ -146,7 +146,7 @@ impl Vla {
             (Some(_), Some(p)) if p.len() == self.config.proprio_dim => {
                 flops += crate::flops::matmul_flops(1, 1, self.config.proprio_dim, d);
                 Some(Tensor::<3>::from_data(
-                    TensorData::new(p.to_vec(), [1, 1, p.len()]),
+                    TensorData::new(self.normalize_proprio(p), [1, 1, p.len()]),
                     &device,
                 ))
             }
@@ -326,19 +326,34 @@ impl Vla {
     pub fn normalize(&self, row: &[f32]) -> Vec<f32> {
         match &self.config.action_bounds {
             None => row.to_vec(),
-            Some((lo, hi)) => row
-                .iter()
-                .zip(lo.iter().zip(hi))
-                .map(|(&x, (&l, &h))| {
-                    if h > l {
-                        (2.0 * (x - l) / (h - l) - 1.0).clamp(-1.0, 1.0)
-                    } else {
-                        0.0
-                    }
-                })
-                .collect(),
+            Some((lo, hi)) => normalize_row(row, lo, hi),
         }
     }
+
+    /// Maps a proprio row into `[-1, 1]` with the stored proprio bounds, clamped, as
+    /// [`Vla::normalize`] maps actions (OpenVLA-OFT normalises proprio with its dataset bounds
+    /// too); a dimension whose bounds coincide maps to 0. Without bounds the row is returned as
+    /// given.
+    pub fn normalize_proprio(&self, row: &[f32]) -> Vec<f32> {
+        match &self.config.proprio_bounds {
+            None => row.to_vec(),
+            Some((lo, hi)) => normalize_row(row, lo, hi),
+        }
+    }
+}
+
+/// `2·(x − l)/(h − l) − 1` per value, clamped to `[-1, 1]`; 0 where `h = l`.
+fn normalize_row(row: &[f32], lo: &[f32], hi: &[f32]) -> Vec<f32> {
+    row.iter()
+        .zip(lo.iter().zip(hi))
+        .map(|(&x, (&l, &h))| {
+            if h > l {
+                (2.0 * (x - l) / (h - l) - 1.0).clamp(-1.0, 1.0)
+            } else {
+                0.0
+            }
+        })
+        .collect()
 }
 
 /// Cuts every camera's frame into the grid's patches, flattened `(y, x, channel)` within a

@@ -33,6 +33,13 @@ pub struct VlaFile {
     /// The action dimension that opens/closes the gripper (compared by sign in the proxies).
     #[serde(default)]
     pub gripper_dim: Option<usize>,
+    /// Per-dimension bounds that map proprio values into `[-1, 1]` before the proprio
+    /// projection (absent: the values go in as recorded, as in the bundled policy).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proprio_low: Option<Vec<f32>>,
+    /// See `proprio_low`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proprio_high: Option<Vec<f32>>,
 }
 
 /// The validated wrapper configuration.
@@ -50,6 +57,8 @@ pub struct VlaConfig {
     pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
     /// The gripper's action dimension, if any.
     pub gripper_dim: Option<usize>,
+    /// Proprio normalisation bounds, if the policy normalises its proprio.
+    pub proprio_bounds: Option<(Vec<f32>, Vec<f32>)>,
 }
 
 impl VlaConfig {
@@ -74,30 +83,27 @@ impl VlaConfig {
         if f.chunk == 0 {
             return Err(bad("chunk", "0".into(), "must be positive"));
         }
-        let action_bounds = match (&f.action_low, &f.action_high) {
-            (None, None) => None,
-            (Some(lo), Some(hi)) if lo.len() == f.action_dim && hi.len() == f.action_dim => {
-                if lo
-                    .iter()
-                    .zip(hi)
-                    .any(|(l, h)| !(l.is_finite() && h.is_finite() && h >= l))
-                {
-                    return Err(bad(
-                        "action_high",
-                        format!("{hi:?}"),
-                        "bounds must be finite with high ≥ low",
-                    ));
-                }
-                Some((lo.clone(), hi.clone()))
-            }
-            _ => {
-                return Err(bad(
-                    "action_low",
-                    format!("{:?}", f.action_low),
-                    "action_low and action_high need action_dim values each",
-                ));
-            }
-        };
+        let action_bounds = bounds(
+            (&f.action_low, &f.action_high),
+            f.action_dim,
+            ("action_low", "action_high"),
+            "action_low and action_high need action_dim values each",
+        )
+        .map_err(|(field, value, reason)| bad(field, value, reason))?;
+        let proprio_bounds = bounds(
+            (&f.proprio_low, &f.proprio_high),
+            f.proprio_dim,
+            ("proprio_low", "proprio_high"),
+            "proprio_low and proprio_high need proprio_dim values each",
+        )
+        .map_err(|(field, value, reason)| bad(field, value, reason))?;
+        if proprio_bounds.is_some() && f.proprio_dim == 0 {
+            return Err(bad(
+                "proprio_low",
+                format!("{:?}", f.proprio_low),
+                "a policy without proprio (proprio_dim 0) has no proprio bounds",
+            ));
+        }
         if let Some(g) = f.gripper_dim.filter(|&g| g >= f.action_dim) {
             return Err(bad(
                 "gripper_dim",
@@ -112,6 +118,7 @@ impl VlaConfig {
             proprio_dim: f.proprio_dim,
             action_bounds,
             gripper_dim: f.gripper_dim,
+            proprio_bounds,
         })
     }
 
@@ -128,6 +135,136 @@ impl VlaConfig {
             action_low: self.action_bounds.as_ref().map(|b| b.0.clone()),
             action_high: self.action_bounds.as_ref().map(|b| b.1.clone()),
             gripper_dim: self.gripper_dim,
+            proprio_low: self.proprio_bounds.as_ref().map(|b| b.0.clone()),
+            proprio_high: self.proprio_bounds.as_ref().map(|b| b.1.clone()),
+        }
+    }
+}
+
+/// Per-dimension `(low, high)` bounds.
+pub type Bounds = (Vec<f32>, Vec<f32>);
+
+/// A `(field, value, reason)` for [`ModelError::Config`].
+type Bad = (&'static str, String, &'static str);
+
+/// Per-dimension `(low, high)` bounds from two optional fields of `n` values each: both absent
+/// is `None`; one absent, a wrong length, a non-finite value or `high < low` is an error
+/// naming the field.
+fn bounds(
+    (low, high): (&Option<Vec<f32>>, &Option<Vec<f32>>),
+    n: usize,
+    (low_field, high_field): (&'static str, &'static str),
+    lengths: &'static str,
+) -> Result<Option<Bounds>, Bad> {
+    match (low, high) {
+        (None, None) => Ok(None),
+        (Some(lo), Some(hi)) if lo.len() == n && hi.len() == n => {
+            if lo
+                .iter()
+                .zip(hi)
+                .any(|(l, h)| !(l.is_finite() && h.is_finite() && h >= l))
+            {
+                return Err((
+                    high_field,
+                    format!("{hi:?}"),
+                    "bounds must be finite with high ≥ low",
+                ));
+            }
+            Ok(Some((lo.clone(), hi.clone())))
+        }
+        _ => Err((low_field, format!("{low:?}"), lengths)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file() -> VlaFile {
+        VlaFile {
+            grid_rows: 2,
+            grid_cols: 2,
+            patch: 4,
+            cameras: 1,
+            action_dim: 2,
+            chunk: 2,
+            proprio_dim: 3,
+            action_low: Some(vec![-1.0, -1.0]),
+            action_high: Some(vec![1.0, 1.0]),
+            gripper_dim: None,
+            proprio_low: Some(vec![0.0, 1.0, 2.0]),
+            proprio_high: Some(vec![1.0, 1.0, 4.0]),
+        }
+    }
+
+    #[test]
+    fn proprio_bounds_round_trip_and_are_optional() {
+        let f = file();
+        let c = VlaConfig::from_file(&f, "vla.json").unwrap();
+        assert_eq!(
+            c.proprio_bounds,
+            Some((vec![0.0, 1.0, 2.0], vec![1.0, 1.0, 4.0]))
+        );
+        assert_eq!(c.to_file(), f);
+        // A file without them (every policy trained before proprio was normalised) loads, and
+        // is written back without the fields.
+        let old = VlaFile {
+            proprio_low: None,
+            proprio_high: None,
+            ..file()
+        };
+        let c = VlaConfig::from_file(&old, "vla.json").unwrap();
+        assert_eq!(c.proprio_bounds, None);
+        let json = serde_json::to_string(&c.to_file()).unwrap();
+        assert!(!json.contains("proprio_low"), "{json}");
+    }
+
+    #[test]
+    fn bad_proprio_bounds_name_the_field_and_value() {
+        let cases = [
+            (
+                VlaFile {
+                    proprio_high: None,
+                    ..file()
+                },
+                "proprio_low",
+            ),
+            (
+                VlaFile {
+                    proprio_low: Some(vec![0.0, 1.0]),
+                    ..file()
+                },
+                "proprio_low",
+            ),
+            (
+                VlaFile {
+                    proprio_high: Some(vec![1.0, 0.5, 4.0]),
+                    ..file()
+                },
+                "proprio_high",
+            ),
+            (
+                VlaFile {
+                    proprio_high: Some(vec![1.0, f32::NAN, 4.0]),
+                    ..file()
+                },
+                "proprio_high",
+            ),
+            (
+                VlaFile {
+                    proprio_dim: 0,
+                    proprio_low: Some(vec![]),
+                    proprio_high: Some(vec![]),
+                    ..file()
+                },
+                "proprio_low",
+            ),
+        ];
+        for (f, field) in cases {
+            let err = VlaConfig::from_file(&f, "m/vla.json")
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("m/vla.json") && err.contains(field), "{err}");
         }
     }
 }

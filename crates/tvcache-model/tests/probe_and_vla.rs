@@ -260,6 +260,53 @@ fn vla_step_save_and_load_round_trip() {
     assert_eq!(hf.config(), v.backbone.config());
 }
 
+/// A policy with proprio bounds feeds `2·(x − low)/(high − low) − 1`, clamped, to its proprio
+/// projection: its step on a raw row equals the same weights' step without bounds on the
+/// normalised row; the bounds survive a save and load.
+#[test]
+fn proprio_bounds_normalise_what_the_policy_sees() {
+    let plain = vla();
+    let mut cfg = plain.config().clone();
+    cfg.proprio_bounds = Some((vec![-1.0, 10.0], vec![3.0, 10.0]));
+    let dir = std::env::temp_dir().join(format!("tvcache-vla-proprio-{}", std::process::id()));
+    plain.save(&dir).unwrap();
+    let mut file: tvcache_model::VlaFile =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("vla.json")).unwrap()).unwrap();
+    file.proprio_low = Some(vec![-1.0, 10.0]);
+    file.proprio_high = Some(vec![3.0, 10.0]);
+    std::fs::write(dir.join("vla.json"), serde_json::to_string(&file).unwrap()).unwrap();
+    let bounded = Vla::load(&dir, &Device::flex()).unwrap();
+    assert_eq!(bounded.config(), &cfg);
+    // (0 + 1)/4·2 − 1 = −0.5; a dimension with equal bounds maps to 0; 9 clamps to 1.
+    assert_eq!(bounded.normalize_proprio(&[0.0, 7.0]), vec![-0.5, 0.0]);
+    assert_eq!(bounded.normalize_proprio(&[9.0, 10.0]), vec![1.0, 0.0]);
+    assert_eq!(plain.normalize_proprio(&[0.0, 7.0]), vec![0.0, 7.0]);
+
+    let f = frames(3);
+    let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
+    let prompt = plain.encode("push the block");
+    let act = |model: &Vla, proprio: &[f32]| {
+        let obs = Observation {
+            frames: &refs,
+            prompt: &prompt,
+            proprio: Some(proprio),
+        };
+        let mut cache = model.backbone.new_cache(12, None).unwrap();
+        model
+            .step(
+                &obs,
+                &mut Plan::compute_all(4, 12),
+                &mut cache,
+                &mut NoProbe,
+            )
+            .unwrap()
+            .actions
+    };
+    assert_eq!(act(&bounded, &[0.0, 7.0]), act(&plain, &[-0.5, 0.0]));
+    assert_ne!(act(&bounded, &[0.0, 7.0]), act(&plain, &[0.0, 7.0]));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn vla_rejects_bad_observations() {
     let v = vla();

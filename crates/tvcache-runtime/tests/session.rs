@@ -36,6 +36,7 @@ fn model() -> Arc<Vla> {
         proprio_dim: 2,
         action_bounds: None,
         gripper_dim: None,
+        proprio_bounds: None,
     };
     let tokenizer = Tokenizer::from_instructions(INSTRUCTIONS);
     let device = Backend::default().device();
