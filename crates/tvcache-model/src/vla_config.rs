@@ -54,11 +54,11 @@ pub struct VlaConfig {
     /// Proprio width (0 = none).
     pub proprio_dim: usize,
     /// Un-normalisation bounds, if trained.
-    pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
+    pub action_bounds: Option<Bounds>,
     /// The gripper's action dimension, if any.
     pub gripper_dim: Option<usize>,
     /// Proprio normalisation bounds, if the policy normalises its proprio.
-    pub proprio_bounds: Option<(Vec<f32>, Vec<f32>)>,
+    pub proprio_bounds: Option<Bounds>,
 }
 
 impl VlaConfig {
@@ -88,15 +88,15 @@ impl VlaConfig {
             f.action_dim,
             ("action_low", "action_high"),
             "action_low and action_high need action_dim values each",
-        )
-        .map_err(|(field, value, reason)| bad(field, value, reason))?;
+            &bad,
+        )?;
         let proprio_bounds = bounds(
             (&f.proprio_low, &f.proprio_high),
             f.proprio_dim,
             ("proprio_low", "proprio_high"),
             "proprio_low and proprio_high need proprio_dim values each",
-        )
-        .map_err(|(field, value, reason)| bad(field, value, reason))?;
+            &bad,
+        )?;
         if proprio_bounds.is_some() && f.proprio_dim == 0 {
             return Err(bad(
                 "proprio_low",
@@ -144,18 +144,16 @@ impl VlaConfig {
 /// Per-dimension `(low, high)` bounds.
 pub type Bounds = (Vec<f32>, Vec<f32>);
 
-/// A `(field, value, reason)` for [`ModelError::Config`].
-type Bad = (&'static str, String, &'static str);
-
 /// Per-dimension `(low, high)` bounds from two optional fields of `n` values each: both absent
 /// is `None`; one absent, a wrong length, a non-finite value or `high < low` is an error
-/// naming the field.
+/// naming the field (made by `bad` from the field, its value and the reason).
 fn bounds(
     (low, high): (&Option<Vec<f32>>, &Option<Vec<f32>>),
     n: usize,
     (low_field, high_field): (&'static str, &'static str),
     lengths: &'static str,
-) -> Result<Option<Bounds>, Bad> {
+    bad: &impl Fn(&'static str, String, &'static str) -> ModelError,
+) -> Result<Option<Bounds>, ModelError> {
     match (low, high) {
         (None, None) => Ok(None),
         (Some(lo), Some(hi)) if lo.len() == n && hi.len() == n => {
@@ -164,7 +162,7 @@ fn bounds(
                 .zip(hi)
                 .any(|(l, h)| !(l.is_finite() && h.is_finite() && h >= l))
             {
-                return Err((
+                return Err(bad(
                     high_field,
                     format!("{hi:?}"),
                     "bounds must be finite with high ≥ low",
@@ -172,7 +170,7 @@ fn bounds(
             }
             Ok(Some((lo.clone(), hi.clone())))
         }
-        _ => Err((low_field, format!("{low:?}"), lengths)),
+        _ => Err(bad(low_field, format!("{low:?}"), lengths)),
     }
 }
 
