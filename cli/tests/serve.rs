@@ -447,10 +447,36 @@ fn two_clients_get_their_own_sessions() {
 
 #[test]
 fn sigterm_stops_it_cleanly() {
-    let mut server = start(&["--method", "fastv", "--retention", "0.5"]);
-    let (mut ws, _) = connect(server.port);
+    let server = start(&["--method", "fastv", "--retention", "0.5"]);
+    let (ws, _) = connect(server.port);
+    let pid = server.child.id().to_string();
+    stops_cleanly_on(server, ws, &pid);
+}
+
+/// The kernel may hand a process's signal to any of its threads; one that takes it in a socket
+/// read with a timeout sees the read interrupted. `kill` given a thread's id offers the signal
+/// to that thread first, so this one lands on the connection's own thread.
+#[cfg(target_os = "linux")]
+#[test]
+fn sigterm_taken_by_a_connection_thread_stops_it_cleanly() {
+    let server = start(&["--method", "fastv", "--retention", "0.5"]);
+    let (ws, _) = connect(server.port);
+    let tasks = format!("/proc/{}/task", server.child.id());
+    let conn: Vec<String> = std::fs::read_dir(&tasks)
+        .unwrap()
+        .map(|t| t.unwrap().path())
+        .filter(|t| std::fs::read_to_string(t.join("comm")).is_ok_and(|c| c.trim() == "conn-1"))
+        .map(|t| t.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(conn.len(), 1, "one thread named conn-1 in {tasks}");
+    stops_cleanly_on(server, ws, &conn[0]);
+}
+
+/// Sends SIGTERM to `target` (the server or one of its threads) and checks that the open
+/// connection gets the server's close and the server exits 0.
+fn stops_cleanly_on(mut server: Server, mut ws: Ws, target: &str) {
     let status = Command::new("kill")
-        .args(["-TERM", &server.child.id().to_string()])
+        .args(["-TERM", target])
         .status()
         .unwrap();
     assert!(status.success());

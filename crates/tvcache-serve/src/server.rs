@@ -5,6 +5,7 @@
 //! input is answered with a text frame (openpi's client raises it as the server's error) and the
 //! connection is closed; the server goes on serving the others. The accept loop and every
 //! connection poll the stop flag, so SIGINT/SIGTERM end the server within a poll period.
+//! Connection threads are named `conn-<id>`, the id of the server's log lines.
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -183,7 +184,17 @@ impl Server {
                     Ok((stream, peer)) => {
                         let shared = &*self.shared;
                         let id = shared.next_id.fetch_add(1, Ordering::Relaxed);
-                        scope.spawn(move || shared.connection(stream, peer, id, stop));
+                        let spawned = thread::Builder::new()
+                            .name(format!("conn-{id}"))
+                            .spawn_scoped(scope, move || {
+                                shared.connection(Socket(stream), peer, id, stop)
+                            });
+                        if let Err(e) = spawned {
+                            // The stream went with the closure: the client sees the end.
+                            shared.log(format_args!(
+                                "connection {id} from {peer}: no thread for it: {e}"
+                            ));
+                        }
                     }
                     Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => thread::sleep(POLL),
                     // A connection that failed before it was accepted (reset, out of file
@@ -203,6 +214,41 @@ fn transient(e: &std::io::Error) -> bool {
         e.kind(),
         ConnectionAborted | ConnectionReset | Interrupted | TimedOut
     ) || e.raw_os_error().is_some_and(|n| n == 24 || n == 23) // EMFILE, ENFILE
+}
+
+/// A connection's TCP stream, whose reads and writes go on where a signal interrupted them.
+///
+/// SIGINT and SIGTERM, the server's stop signals, interrupt a blocking read or write on a socket
+/// that has a timeout even though their handlers ask for restarted calls: signal(7) lists socket
+/// calls under SO_RCVTIMEO/SO_SNDTIMEO among those never restarted. The kernel may deliver the
+/// signal to any thread, and the connection whose thread took it ended without its close frame.
+/// Reads still time out every poll period, so the stop flag is seen as promptly as before.
+struct Socket(TcpStream);
+
+/// Calls `io` again for as long as a signal interrupts it.
+fn restarted<T>(mut io: impl FnMut() -> std::io::Result<T>) -> std::io::Result<T> {
+    loop {
+        match io() {
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            done => return done,
+        }
+    }
+}
+
+impl Read for Socket {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        restarted(|| self.0.read(buf))
+    }
+}
+
+impl Write for Socket {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        restarted(|| self.0.write(buf))
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        restarted(|| self.0.flush())
+    }
 }
 
 /// One slot of `max_sessions`, given back when dropped.
@@ -241,7 +287,7 @@ fn opening(stream: &TcpStream) -> Opening {
     let deadline = Instant::now() + HANDSHAKE_TIMEOUT;
     let mut seen = 0;
     loop {
-        let n = match stream.peek(&mut buf) {
+        let n = match restarted(|| stream.peek(&mut buf)) {
             Ok(0) | Err(_) => return Opening::Gone,
             Ok(n) => n,
         };
@@ -286,17 +332,18 @@ impl Shared {
         }
     }
 
-    fn connection(&self, mut stream: TcpStream, peer: SocketAddr, id: u64, stop: &AtomicBool) {
+    fn connection(&self, mut stream: Socket, peer: SocketAddr, id: u64, stop: &AtomicBool) {
         // Accepted sockets may inherit the listener's non-blocking mode on some systems.
-        let setup = stream
+        let tcp = &stream.0;
+        let setup = tcp
             .set_nonblocking(false)
-            .and_then(|()| stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT)))
-            .and_then(|()| stream.set_write_timeout(Some(WRITE_TIMEOUT)))
-            .and_then(|()| stream.set_nodelay(true));
+            .and_then(|()| tcp.set_read_timeout(Some(HANDSHAKE_TIMEOUT)))
+            .and_then(|()| tcp.set_write_timeout(Some(WRITE_TIMEOUT)))
+            .and_then(|()| tcp.set_nodelay(true));
         if setup.is_err() {
             return;
         }
-        match opening(&stream) {
+        match opening(&stream.0) {
             Opening::Gone => return,
             Opening::Health(head) => {
                 let mut sink = vec![0; head];
@@ -347,12 +394,7 @@ impl Shared {
     }
 
     /// Serves one connection until it ends; returns why it ended.
-    fn session(
-        &self,
-        ws: &mut WebSocket<TcpStream>,
-        stop: &AtomicBool,
-        ep: &mut Episode,
-    ) -> String {
+    fn session(&self, ws: &mut WebSocket<Socket>, stop: &AtomicBool, ep: &mut Episode) -> String {
         let cfg = &self.config;
         let mut session = match PolicySession::new(
             Arc::clone(&cfg.model),
@@ -370,7 +412,7 @@ impl Shared {
         if ws
             .send(Message::Binary(self.metadata.clone().into()))
             .is_err()
-            || ws.get_ref().set_read_timeout(Some(POLL)).is_err()
+            || ws.get_ref().0.set_read_timeout(Some(POLL)).is_err()
         {
             return "the client went away".to_owned();
         }
@@ -408,7 +450,7 @@ impl Shared {
                         cfg.max_message_bytes
                     );
                     refuse(ws, &msg);
-                    drain(ws.get_ref());
+                    drain(&ws.get_ref().0);
                     return msg;
                 }
                 Err(e) => return format!("the client went away ({e})"),
@@ -530,7 +572,7 @@ fn encode_routing(w: &mut Writer, out: &StepOutput, method: Method, retention: R
 }
 
 /// Sends `msg` as a text frame (openpi's client raises it as the server's error) and closes.
-fn refuse(ws: &mut WebSocket<TcpStream>, msg: &str) {
+fn refuse(ws: &mut WebSocket<Socket>, msg: &str) {
     let _ = ws.send(Message::text(msg));
     close(ws, CloseCode::Policy, "see the previous message");
 }
@@ -545,7 +587,7 @@ fn drain(stream: &TcpStream) {
     let deadline = Instant::now() + Duration::from_secs(1);
     let mut buf = [0u8; 1 << 16];
     while Instant::now() < deadline {
-        match std::io::Read::read(&mut &*stream, &mut buf) {
+        match restarted(|| std::io::Read::read(&mut &*stream, &mut buf)) {
             Ok(0) => return,
             Ok(_) => {}
             Err(e)
@@ -559,7 +601,7 @@ fn drain(stream: &TcpStream) {
 }
 
 /// Closes the websocket and waits briefly for the client's close.
-fn close(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str) {
+fn close(ws: &mut WebSocket<Socket>, code: CloseCode, reason: &str) {
     let frame = CloseFrame {
         code,
         reason: reason.to_owned().into(),
@@ -567,7 +609,7 @@ fn close(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str) {
     if ws.close(Some(frame)).is_err() {
         return;
     }
-    let _ = ws.get_ref().set_read_timeout(Some(POLL));
+    let _ = ws.get_ref().0.set_read_timeout(Some(POLL));
     let deadline = Instant::now() + Duration::from_secs(1);
     while Instant::now() < deadline {
         match ws.read() {
