@@ -22,7 +22,7 @@ use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use pulp::{Scalar, Simd, WithSimd};
-use tvcache_types::entropy::{LANES, sum_x_ln_x, vectorized};
+use tvcache_types::entropy::{LANES, sum_x_ln_x_before, vectorized};
 
 /// Query rows per block: the scores of a block share every load of the keys.
 const ROWS: usize = 4;
@@ -346,7 +346,13 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
         let mut local = vec![0.0f32; len * n_k];
         let mut sum = vec![0.0f32; len * n_k];
         let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
-        let mut cpu = Duration::ZERO;
+        // Past its last visible key a row's probabilities are zero in every head (a masked
+        // score's exponential is exactly 0): the sums skip them, to the same bits.
+        let start = Instant::now();
+        let visible: Vec<usize> = (rows.clone())
+            .map(|i| visible_keys(&input.mask[i * n_k..(i + 1) * n_k]))
+            .collect();
+        let mut cpu = start.elapsed();
         for h in 0..heads {
             let bh = b * heads + h;
             let kv = (b * kv_heads + h / group) * block;
@@ -378,8 +384,11 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
                 vectorized(
                     #[inline(always)]
                     || {
-                        for (s, &p) in sum.iter_mut().zip(&local) {
-                            *s += p;
+                        let rows = sum.chunks_exact_mut(n_k).zip(local.chunks_exact(n_k));
+                        for ((sum, local), &seen) in rows.zip(&visible) {
+                            for (s, &p) in sum[..seen].iter_mut().zip(&local[..seen]) {
+                                *s += p;
+                            }
                         }
                     },
                 );
@@ -391,11 +400,12 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
             #[inline(always)]
             || {
                 sum.chunks_exact_mut(n_k)
-                    .map(|row| {
-                        for m in row.iter_mut() {
+                    .zip(&visible)
+                    .map(|(row, &seen)| {
+                        for m in row[..seen].iter_mut() {
                             *m /= heads as f32;
                         }
-                        f64::from(sum_x_ln_x(row))
+                        f64::from(sum_x_ln_x_before(row, seen))
                     })
                     .collect()
             },
@@ -432,6 +442,21 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
         mean_x_ln_x,
         entropy_cpu,
     }
+}
+
+/// One past the last key a query row may see (`mask` is its row of [`AttentionInput::mask`],
+/// `true` where hidden); 0 for a row that sees none. Whole blocks of hidden keys at the end are
+/// compared at once.
+fn visible_keys(mask: &[bool]) -> usize {
+    const BLOCK: usize = 16;
+    let mut end = mask.len();
+    while end >= BLOCK && mask[end - BLOCK..end] == [true; BLOCK] {
+        end -= BLOCK;
+    }
+    while end > 0 && mask[end - 1] {
+        end -= 1;
+    }
+    end
 }
 
 /// Runs `op` compiled for the widest vector unit the CPU has that `width` allows, else for the
@@ -806,6 +831,7 @@ impl MatmulRows<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tvcache_types::entropy::sum_x_ln_x;
 
     #[test]
     fn exp_matches_libm() {
@@ -986,7 +1012,13 @@ mod tests {
         let q = values(batch * heads * n_q * hd, 11);
         let k = values(batch * kv_heads * n_k * hd, 12);
         let v = values(batch * kv_heads * n_k * hd, 13);
-        let mask: Vec<bool> = (0..n_q * n_k).map(|x| x % n_k > x / n_k + 10).collect();
+        // Causal with an offset, holes (every seventh key), and a row that sees no key.
+        let mask: Vec<bool> = (0..n_q * n_k)
+            .map(|x| {
+                let (i, j) = (x / n_k, x % n_k);
+                j > i + 10 || j % 7 == 3 || i == 5
+            })
+            .collect();
         let (kt, vt) = (
             transpose_keys(&k, batch * kv_heads, n_k, hd),
             transpose_keys(&v, batch * kv_heads, n_k, hd),

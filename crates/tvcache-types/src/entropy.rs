@@ -96,6 +96,17 @@ pub fn sum_x_ln_x(row: &[f32]) -> f32 {
     sum_and_x_ln_x(row).1
 }
 
+/// [`sum_x_ln_x`] of a row whose entries from `nonzero` on are zero (a causally masked
+/// attention row), with the same bits, reading only the entries up to `nonzero` rounded up to
+/// whole [`LANES`] chunks: a zero adds `0 · ln 0 = +0` to a sum that starts at `+0` and stays
+/// non-positive, which leaves it unchanged, so the skipped chunks and the tail change nothing.
+#[inline(always)]
+pub fn sum_x_ln_x_before(row: &[f32], nonzero: usize) -> f32 {
+    let whole = row.len() - row.len() % LANES;
+    let read = nonzero.div_ceil(LANES) * LANES;
+    sum_x_ln_x(if read <= whole { &row[..read] } else { row })
+}
+
 #[inline(always)]
 fn x_ln_x(x: f32) -> f32 {
     let positive = x >= f32::MIN_POSITIVE;
@@ -160,6 +171,27 @@ mod tests {
         // No mass: the uniform maximum, never NaN.
         check(&[0.0; 8], 8f32.ln());
         check(&[5.0], 0.0);
+    }
+
+    /// Every prefix length of rows that are not multiples of LANES long (and one that is), with
+    /// values from tiny to one: the same bits as the whole row.
+    #[test]
+    fn a_zero_tail_is_skipped_to_the_bit() {
+        for n in [1, 15, 16, 17, 40, 48, 75] {
+            for nonzero in 0..=n {
+                let row: Vec<f32> = (0..n)
+                    .map(|j| {
+                        if j < nonzero {
+                            ((j * 37 % 101) as f32 / 101.0).powi(1 + (j % 5) as i32 * 6)
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let (whole, part) = (sum_x_ln_x(&row), sum_x_ln_x_before(&row, nonzero));
+                assert_eq!(whole.to_bits(), part.to_bits(), "n {n}, nonzero {nonzero}");
+            }
+        }
     }
 
     #[test]
