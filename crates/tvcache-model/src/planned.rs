@@ -24,12 +24,21 @@ use crate::host::gather;
 use crate::kernels;
 use crate::llama::{Llama, attention_mask};
 
-/// Per-layer keys and values of every visual token, post-RoPE, on the host, transposed as the
-/// attention kernel reads them: `[N_KV, hd, L_v]` row-major each.
+/// Per-layer keys and values of every visual token, post-RoPE, on the host, in the layout the
+/// attention kernel reads when every visual token is a key: `[N_KV, hd, padded_keys(bos + L_v +
+/// tail)]` row-major each, BOS columns first, then the visual tokens in order, then the tail,
+/// zero beyond. The BOS and tail columns are this step's (written before they are read); the
+/// visual columns are what reuse serves. A caching step's attention reads the slot itself, with
+/// no copy.
 #[derive(Debug, Clone)]
 pub struct KvStorage {
     keys: Vec<Vec<f32>>,
     values: Vec<Vec<f32>>,
+    /// `(bos, tail)` of the slots' columns; a query with another layout lays them out again.
+    columns: (usize, usize),
+    /// Values of one key/value head's visual columns `hd`, and `L_v`.
+    head_dim: usize,
+    visual: usize,
     /// The captured rows' probabilities of the layer being run, reused from layer to layer and
     /// step to step.
     probs: Vec<f32>,
@@ -130,10 +139,14 @@ impl Llama {
             visual_tokens,
             bytes_per_value: 4,
         };
-        let zeros = || vec![0.0f32; cfg.kv_heads * visual_tokens * cfg.head_dim];
+        let width = kernels::padded_keys(visual_tokens);
+        let zeros = || vec![0.0f32; cfg.kv_heads * cfg.head_dim * width];
         let storage = KvStorage {
             keys: (0..cfg.layers).map(|_| zeros()).collect(),
             values: (0..cfg.layers).map(|_| zeros()).collect(),
+            columns: (0, 0),
+            head_dim: cfg.head_dim,
+            visual: visual_tokens,
             probs: Vec::new(),
         };
         Ok(CacheStore::new(layout, storage, max_age)?)
@@ -194,6 +207,7 @@ impl Llama {
         let enforced = cache.enforce(plan)?;
 
         let tail = layout.text + layout.proprio + layout.action;
+        cache.storage_mut().lay_out(layout.bos, tail);
         let tail_start = layout.text_range().start;
         let mut rows: Option<Rows> = None;
         // The hidden state on the host, `[rows, d]`: BOS, the computed visual rows, the tail.
@@ -249,8 +263,19 @@ impl Llama {
             };
             shape.write(&mut storage.keys[l], &fresh.k, &r.computed);
             shape.write(&mut storage.values[l], &fresh.v, &r.computed);
-            let keys = shape.assemble(&fresh.k, &storage.keys[l], &r.keyed);
-            let values = shape.assemble(&fresh.v, &storage.values[l], &r.keyed);
+            // Every visual token a key (caching, or nothing dropped yet): the slot is the
+            // kernel's input; otherwise the kept tokens' columns are gathered.
+            let every = n_keyed == layout.visual;
+            let gathered = (!every).then(|| {
+                (
+                    shape.gather(&storage.keys[l], &r.keyed),
+                    shape.gather(&storage.values[l], &r.keyed),
+                )
+            });
+            let (keys, values): (&[f32], &[f32]) = match &gathered {
+                Some((k, v)) => (k, v),
+                None => (&storage.keys[l], &storage.values[l]),
+            };
 
             // The probabilities of only the query rows the probe reads; VLA-Cache's entropy of
             // every row is summed inside the kernel instead.
@@ -260,8 +285,8 @@ impl Llama {
             let hidden_in = request.hidden_states.then(|| rows_array(h.clone(), n_q, d));
             let input = kernels::AttentionInput {
                 q: &fresh.q,
-                kt: &keys,
-                vt: &values,
+                kt: keys,
+                vt: values,
                 mask: &r.mask,
                 batch: 1,
                 heads: cfg.heads,
@@ -508,60 +533,85 @@ impl KvShape {
         self.bos + self.computed + self.tail
     }
 
-    /// Writes the fresh rows of the `computed` visual tokens into the cache slot.
+    /// Columns of a slot row ([`KvStorage`]).
+    fn stride(&self) -> usize {
+        kernels::padded_keys(self.bos + self.visual + self.tail)
+    }
+
+    /// Writes the fresh rows into the slot's columns: BOS, the `computed` visual tokens, the
+    /// tail.
     ///
     /// # Shapes
-    /// - slot: `[N_KV, hd, L_v]`; fresh: `[N_KV, fresh, hd]`
+    /// - slot: `[N_KV, hd, stride]`; fresh: `[N_KV, fresh, hd]`
     fn write(&self, slot: &mut [f32], fresh: &[f32], computed: &[usize]) {
-        let (hd, rows, n) = (self.hd, self.fresh(), self.visual);
+        let (hd, rows, n) = (self.hd, self.fresh(), self.stride());
+        let tail_column = self.bos + self.visual;
         for h in 0..self.kv_heads {
             let slot = &mut slot[h * hd * n..(h + 1) * hd * n];
-            for (c, &j) in computed.iter().enumerate() {
-                let src = &fresh[(h * rows + self.bos + c) * hd..][..hd];
-                for (d, &x) in src.iter().enumerate() {
-                    slot[d * n + j] = x;
+            let fresh = &fresh[h * rows * hd..(h + 1) * rows * hd];
+            let mut column = |column: usize, row: usize| {
+                for (d, &x) in fresh[row * hd..(row + 1) * hd].iter().enumerate() {
+                    slot[d * n + column] = x;
                 }
+            };
+            for b in 0..self.bos {
+                column(b, b);
+            }
+            for (c, &j) in computed.iter().enumerate() {
+                column(self.bos + j, self.bos + c);
+            }
+            for t in 0..self.tail {
+                column(tail_column + t, self.bos + self.computed + t);
             }
         }
     }
 
-    /// The layer's keys (or values) transposed for the attention kernel: columns for the fresh
-    /// BOS rows, the `keyed` visual tokens from the slot (which already holds this step's
-    /// computed ones), the fresh tail, zero beyond.
+    /// The layer's keys (or values) transposed for the attention kernel when only the `keyed`
+    /// visual tokens are keys: the slot's BOS columns, those tokens' columns, its tail columns,
+    /// zero beyond.
     ///
     /// # Shapes
-    /// - fresh: `[N_KV, fresh, hd]`; slot: `[N_KV, hd, L_v]`
-    ///   → `[N_KV, hd, padded_keys(bos + keyed + tail)]`
-    fn assemble(&self, fresh: &[f32], slot: &[f32], keyed: &[usize]) -> Vec<f32> {
-        let (hd, rows, n) = (self.hd, self.fresh(), self.visual);
-        let n_k = self.bos + keyed.len() + self.tail;
+    /// - slot: `[N_KV, hd, stride]` → `[N_KV, hd, padded_keys(bos + keyed + tail)]`
+    fn gather(&self, slot: &[f32], keyed: &[usize]) -> Vec<f32> {
+        let (hd, n, bos, tail) = (self.hd, self.stride(), self.bos, self.tail);
+        let n_k = bos + keyed.len() + tail;
         let n_kp = kernels::padded_keys(n_k);
-        let every = keyed.len() == n;
         let mut out = vec![0.0f32; self.kv_heads * hd * n_kp];
-        for h in 0..self.kv_heads {
-            let fresh = &fresh[h * rows * hd..(h + 1) * rows * hd];
-            let tail = &fresh[(self.bos + self.computed) * hd..];
-            for d in 0..hd {
-                let col = &mut out[(h * hd + d) * n_kp..][..n_k];
-                let from = &slot[(h * hd + d) * n..][..n];
-                for b in 0..self.bos {
-                    col[b] = fresh[b * hd + d];
-                }
-                let visual = &mut col[self.bos..self.bos + keyed.len()];
-                if every {
-                    visual.copy_from_slice(from);
-                } else {
-                    for (x, &j) in visual.iter_mut().zip(keyed) {
-                        *x = from[j];
-                    }
-                }
-                let col = &mut col[self.bos + keyed.len()..];
-                for t in 0..self.tail {
-                    col[t] = tail[t * hd + d];
-                }
+        for row in 0..self.kv_heads * hd {
+            let from = &slot[row * n..(row + 1) * n];
+            let col = &mut out[row * n_kp..][..n_k];
+            col[..bos].copy_from_slice(&from[..bos]);
+            for (x, &j) in col[bos..bos + keyed.len()].iter_mut().zip(keyed) {
+                *x = from[bos + j];
             }
+            let tail_from = bos + self.visual;
+            col[bos + keyed.len()..].copy_from_slice(&from[tail_from..tail_from + tail]);
         }
         out
+    }
+}
+
+impl KvStorage {
+    /// Lays the slots out for `bos` and `tail` columns around the visual ones, keeping what
+    /// the visual columns hold (a prompt of another length moves them).
+    fn lay_out(&mut self, bos: usize, tail: usize) {
+        if self.columns == (bos, tail) {
+            return;
+        }
+        let (old_bos, old_tail) = self.columns;
+        let (hd, visual) = (self.head_dim, self.visual);
+        let old = kernels::padded_keys(old_bos + visual + old_tail);
+        let new = kernels::padded_keys(bos + visual + tail);
+        for slot in self.keys.iter_mut().chain(self.values.iter_mut()) {
+            let rows = slot.len() / old;
+            debug_assert_eq!(rows % hd, 0);
+            let mut moved = vec![0.0f32; rows * new];
+            for (to, from) in moved.chunks_exact_mut(new).zip(slot.chunks_exact(old)) {
+                to[bos..bos + visual].copy_from_slice(&from[old_bos..old_bos + visual]);
+            }
+            *slot = moved;
+        }
+        self.columns = (bos, tail);
     }
 }
 

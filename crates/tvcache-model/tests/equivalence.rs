@@ -124,6 +124,51 @@ fn reuse_from_the_same_input_equals_the_full_forward() {
     assert!(diff <= 1e-5, "max |diff| = {diff}");
 }
 
+/// The visual tokens' keys and values do not depend on the prompt after them, so a step with a
+/// prompt of another length serves the next step's reuse, there and back (the second prompt is
+/// long enough to need more padded key columns than the first).
+#[test]
+fn reuse_across_prompts_of_other_lengths_equals_the_full_forward() {
+    let (m, d) = (model(), config().hidden);
+    let long = tvcache_types::TokenLayout {
+        text: LAYOUT.text + 11,
+        ..LAYOUT
+    };
+    // The same BOS, visual, proprio and action rows; eleven more text rows.
+    let e = embeds(0);
+    let cut = LAYOUT.proprio_range().start * d;
+    let mut e_long = e[..cut].to_vec();
+    e_long.extend(Init::new(300).normals(11 * d, 1.0));
+    e_long.extend_from_slice(&e[cut..]);
+    let run = |layout: &tvcache_types::TokenLayout,
+               e: &[f32],
+               plan: &mut Plan,
+               cache: &mut tvcache_model::KvCache| {
+        let out = m
+            .forward_planned(tensor2(e, layout.len()), layout, plan, cache, &mut NoProbe)
+            .expect("planned forward");
+        let full = m.forward_plain(
+            tensor2(e, layout.len()).unsqueeze(),
+            layout.action_range().start,
+        );
+        max_diff(&host(out.hidden), &rows_at(&host(full), &out.positions))
+    };
+    let mut cache = m.new_cache(LAYOUT.visual, None).unwrap();
+    let all = || Plan::compute_all(config().layers, LAYOUT.visual);
+    assert!(run(&LAYOUT, &e, &mut all(), &mut cache) <= 1e-6);
+    for (layout, e) in [(&long, &e_long), (&LAYOUT, &e), (&long, &e_long)] {
+        let mut plan = reuse_plan();
+        let diff = run(layout, e, &mut plan, &mut cache);
+        assert_eq!(
+            plan,
+            reuse_plan(),
+            "refused a reuse at text {}",
+            layout.text
+        );
+        assert!(diff <= 1e-5, "text {}: max |diff| = {diff}", layout.text);
+    }
+}
+
 #[test]
 fn first_step_refuses_every_reuse() {
     let m = model();
