@@ -220,6 +220,8 @@ def model_shape_flags(model: Path) -> list[str]:
              "--patch", str(vla["patch"]), "--chunk", str(vla["chunk"])]
     if vla.get("gripper_dim") is not None:
         flags += ["--gripper-dim", str(vla["gripper_dim"])]
+    flags += ["--proprio-input",
+              "token-and-queries" if vla.get("proprio_to_queries") else "token"]
     return flags
 
 

@@ -102,6 +102,8 @@ fn train_writes_a_loadable_model_and_a_resumed_run_gives_the_same_curve() {
         vla["proprio_high"].as_array().unwrap(),
     );
     assert_eq!((low.len(), high.len()), (4, 4), "{vla}");
+    // By default the proprio embedding also goes to every action query.
+    assert_eq!(vla["proprio_to_queries"], serde_json::json!(true), "{vla}");
     let rows: Vec<Vec<f64>> = ["ep_100", "ep_101"]
         .iter()
         .flat_map(|e| {
@@ -450,6 +452,18 @@ fn train_init_starts_from_a_trained_policy_and_keeps_its_bounds() {
     assert_eq!(o.status.code(), Some(1));
     assert!(
         stderr(&o).contains("--intermediate is 40 but the model has 43"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!wrong.exists());
+    let o = train(
+        wrong.to_str().unwrap(),
+        "2",
+        &["--init", init, "--proprio-input", "token"],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("--proprio-input is token but the model's is token-and-queries"),
         "{}",
         stderr(&o)
     );

@@ -37,7 +37,7 @@ use tvcache_episodes::{Dataset, Labels};
 use tvcache_model::{Backend, OptimSettings, Sample, Trainer, TrainingData, Vla, q99_bounds};
 
 use crate::util::files::{write_file, write_json};
-use crate::util::model_shape::{ModelShape, random_model};
+use crate::util::model_shape::{ModelShape, ProprioInput, random_model};
 use crate::util::paraphrases::Paraphrases;
 use crate::util::progress;
 
@@ -382,6 +382,24 @@ fn load_init(
             dir.display(),
             shape.gripper_dim,
             cfg.gripper_dim
+        );
+    }
+    let to_queries = shape.proprio_input == ProprioInput::TokenAndQueries;
+    if cfg.proprio_dim > 0 && to_queries != cfg.proprio_to_queries {
+        let has = if cfg.proprio_to_queries {
+            "token-and-queries"
+        } else {
+            "token"
+        };
+        bail!(
+            "--init {}: --proprio-input is {} but the model's is {has} (vla.json \
+             proprio_to_queries); give the model's shape",
+            dir.display(),
+            if to_queries {
+                "token-and-queries"
+            } else {
+                "token"
+            },
         );
     }
     if cfg.action_bounds.is_none() {

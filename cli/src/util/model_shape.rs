@@ -45,6 +45,34 @@ pub struct ModelShape {
     #[arg(long, default_value_t = DEFAULT_VOCAB)]
     #[serde(default = "default_vocab")]
     pub vocab_size: usize,
+    /// Where the proprio embedding goes: `token-and-queries` (its own token, and added to every
+    /// action query, so each query reads the robot's state directly) or `token` (its own token
+    /// only, read through attention: the bundled policy's). `docs/method.md`, "Proprio to the
+    /// action queries", has the measurement behind the default.
+    #[arg(long, value_enum, default_value_t = ProprioInput::TokenAndQueries)]
+    #[serde(default)]
+    pub proprio_input: ProprioInput,
+}
+
+/// Where a policy's proprio embedding goes.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ProprioInput {
+    /// Its own token only (what a run recorded before this option trained).
+    #[default]
+    Token,
+    /// Its own token, and added to every action query.
+    TokenAndQueries,
 }
 
 /// The tokenizer kinds `tokenizer.json` holds.
@@ -154,6 +182,7 @@ pub fn random_model<'a>(
         action_bounds: Some(bounds.unwrap_or((lo, hi))),
         gripper_dim: shape.gripper_dim,
         proprio_bounds: q99_proprio_bounds(ds, p)?,
+        proprio_to_queries: p > 0 && shape.proprio_input == ProprioInput::TokenAndQueries,
     };
     if shape.chunk == 0 {
         bail!("--chunk: 0 must be positive");

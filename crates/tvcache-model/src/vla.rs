@@ -202,7 +202,8 @@ impl Vla {
 
     /// The input embeddings of a batch of steps that share one prompt length:
     /// `[BOS] [patch_embed(patches) + visual_pos] [word_embed(prompt)] [proprio_proj(proprio)]
-    /// [action queries]`.
+    /// [action queries]`, each action query plus `proprio_proj(proprio)` when the policy has
+    /// `proprio_to_queries` (`docs/method.md`, "Proprio to the action queries").
     ///
     /// # Shapes
     /// - patches: `[B, L_v, patch²·3]` (from [`patchify`]); prompt: `[B, T]`;
@@ -237,9 +238,14 @@ impl Vla {
             visual,
             words,
         ];
+        let mut to_queries = None;
         match (&self.proprio_proj, proprio) {
             (Some(proj), Some(p)) if p.dims() == [b, 1, self.config.proprio_dim] => {
-                parts.push(proj.forward(p));
+                let embedded = proj.forward(p);
+                if self.config.proprio_to_queries {
+                    to_queries = Some(embedded.clone());
+                }
+                parts.push(embedded);
             }
             (None, None) => {}
             (_, given) => {
@@ -251,12 +257,16 @@ impl Vla {
             }
         }
         let chunk = self.config.chunk;
-        parts.push(
-            self.action_queries
-                .val()
-                .reshape([1, chunk, d])
-                .repeat_dim(0, b),
-        );
+        let queries = self
+            .action_queries
+            .val()
+            .reshape([1, chunk, d])
+            .repeat_dim(0, b);
+        // [B, chunk, d] + [B, 1, d], broadcast over the chunk.
+        parts.push(match to_queries {
+            Some(embedded) => queries + embedded,
+            None => queries,
+        });
         Ok(Tensor::cat(parts, 1))
     }
 

@@ -40,6 +40,10 @@ pub struct VlaFile {
     /// See `proprio_low`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub proprio_high: Option<Vec<f32>>,
+    /// Whether the proprio embedding is also added to every action query, beside its own token
+    /// (absent: the token only, as in the bundled policy).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub proprio_to_queries: bool,
 }
 
 /// The validated wrapper configuration.
@@ -59,6 +63,8 @@ pub struct VlaConfig {
     pub gripper_dim: Option<usize>,
     /// Proprio normalisation bounds, if the policy normalises its proprio.
     pub proprio_bounds: Option<Bounds>,
+    /// The proprio embedding is added to every action query as well as given its own token.
+    pub proprio_to_queries: bool,
 }
 
 impl VlaConfig {
@@ -104,6 +110,13 @@ impl VlaConfig {
                 "a policy without proprio (proprio_dim 0) has no proprio bounds",
             ));
         }
+        if f.proprio_to_queries && f.proprio_dim == 0 {
+            return Err(bad(
+                "proprio_to_queries",
+                "true".into(),
+                "a policy without proprio (proprio_dim 0) has nothing to add to its queries",
+            ));
+        }
         if let Some(g) = f.gripper_dim.filter(|&g| g >= f.action_dim) {
             return Err(bad(
                 "gripper_dim",
@@ -119,6 +132,7 @@ impl VlaConfig {
             action_bounds,
             gripper_dim: f.gripper_dim,
             proprio_bounds,
+            proprio_to_queries: f.proprio_to_queries,
         })
     }
 
@@ -137,6 +151,7 @@ impl VlaConfig {
             gripper_dim: self.gripper_dim,
             proprio_low: self.proprio_bounds.as_ref().map(|b| b.0.clone()),
             proprio_high: self.proprio_bounds.as_ref().map(|b| b.1.clone()),
+            proprio_to_queries: self.proprio_to_queries,
         }
     }
 }
@@ -192,7 +207,39 @@ mod tests {
             gripper_dim: None,
             proprio_low: Some(vec![0.0, 1.0, 2.0]),
             proprio_high: Some(vec![1.0, 1.0, 4.0]),
+            proprio_to_queries: true,
         }
+    }
+
+    /// `proprio_to_queries` round-trips, is false when absent and left out of the file when
+    /// false, and needs proprio.
+    #[test]
+    fn proprio_to_queries_round_trips_and_needs_proprio() {
+        let c = VlaConfig::from_file(&file(), "vla.json").unwrap();
+        assert!(c.proprio_to_queries);
+        assert_eq!(c.to_file(), file());
+        let mut json: serde_json::Value = serde_json::to_value(file()).unwrap();
+        json.as_object_mut().unwrap().remove("proprio_to_queries");
+        let older: VlaFile = serde_json::from_value(json).unwrap();
+        let c = VlaConfig::from_file(&older, "vla.json").unwrap();
+        assert!(!c.proprio_to_queries);
+        let text = serde_json::to_string(&c.to_file()).unwrap();
+        assert!(!text.contains("proprio_to_queries"), "{text}");
+        let none = VlaFile {
+            proprio_dim: 0,
+            proprio_low: None,
+            proprio_high: None,
+            ..file()
+        };
+        let e = VlaConfig::from_file(&none, "m/vla.json")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("m/vla.json")
+                && e.contains("proprio_to_queries")
+                && e.contains("proprio_dim 0"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -307,6 +307,58 @@ fn proprio_bounds_normalise_what_the_policy_sees() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A policy with `proprio_to_queries` adds its proprio embedding to every action query: its
+/// input embeddings are those of the same weights without it but for the action rows, which
+/// are the plain ones plus the proprio row; the flag survives a save and load.
+#[test]
+fn proprio_to_queries_adds_the_proprio_embedding_to_every_query() {
+    let plain = vla();
+    let dir = std::env::temp_dir().join(format!("tvcache-vla-queries-{}", std::process::id()));
+    plain.save(&dir).unwrap();
+    let mut file: tvcache_model::VlaFile =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("vla.json")).unwrap()).unwrap();
+    assert!(!file.proprio_to_queries);
+    file.proprio_to_queries = true;
+    std::fs::write(dir.join("vla.json"), serde_json::to_string(&file).unwrap()).unwrap();
+    let joined = Vla::load(&dir, &Device::flex()).unwrap();
+    assert!(joined.config().proprio_to_queries);
+    joined.save(&dir).unwrap();
+    assert!(
+        Vla::load(&dir, &Device::flex())
+            .unwrap()
+            .config()
+            .proprio_to_queries
+    );
+
+    let f = frames(2);
+    let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
+    let prompt = plain.encode("push the block");
+    let obs = Observation {
+        frames: &refs,
+        prompt: &prompt,
+        proprio: Some(&[0.3, -0.7]),
+    };
+    let rows = |model: &Vla| -> Vec<Vec<f32>> {
+        let (embeds, _) = model.embed(&obs).unwrap();
+        let d = embeds.dims()[1];
+        let values: Vec<f32> = embeds.into_data().try_to_vec().unwrap();
+        values.chunks(d).map(<[f32]>::to_vec).collect()
+    };
+    let (a, b) = (rows(&plain), rows(&joined));
+    let layout = plain.layout(prompt.len());
+    let proprio_row = &a[layout.proprio_range().start];
+    assert!(proprio_row.iter().any(|&x| x != 0.0));
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        if layout.action_range().contains(&i) {
+            let want: Vec<f32> = x.iter().zip(proprio_row).map(|(q, p)| q + p).collect();
+            assert_eq!(y, &want, "action row {i}");
+        } else {
+            assert_eq!(x, y, "row {i}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn vla_rejects_bad_observations() {
     let v = vla();

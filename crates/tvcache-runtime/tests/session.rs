@@ -37,6 +37,7 @@ fn model() -> Arc<Vla> {
         action_bounds: None,
         gripper_dim: None,
         proprio_bounds: None,
+        proprio_to_queries: false,
     };
     let tokenizer = Tokenizer::from_instructions(INSTRUCTIONS);
     let device = Backend::default().device();

@@ -43,6 +43,7 @@ pub fn vla(instructions: &[&str], device: &Device) -> Vla {
         action_bounds: Some((vec![-1.0, 0.0, 10.0], vec![1.0, 2.0, 20.0])),
         gripper_dim: None,
         proprio_bounds: None,
+        proprio_to_queries: false,
     };
     let tok = Tokenizer::from_instructions(instructions.iter().copied());
     Vla::random(config(), vla_config, tok, 5, device)
