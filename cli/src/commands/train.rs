@@ -384,22 +384,14 @@ fn load_init(
             cfg.gripper_dim
         );
     }
-    let to_queries = shape.proprio_input == ProprioInput::TokenAndQueries;
-    if cfg.proprio_dim > 0 && to_queries != cfg.proprio_to_queries {
-        let has = if cfg.proprio_to_queries {
-            "token-and-queries"
-        } else {
-            "token"
-        };
+    let has = ProprioInput::of(cfg.proprio_to_queries);
+    if cfg.proprio_dim > 0 && shape.proprio_input != has {
         bail!(
-            "--init {}: --proprio-input is {} but the model's is {has} (vla.json \
+            "--init {}: --proprio-input is {} but the model's is {} (vla.json \
              proprio_to_queries); give the model's shape",
             dir.display(),
-            if to_queries {
-                "token-and-queries"
-            } else {
-                "token"
-            },
+            shape.proprio_input.name(),
+            has.name(),
         );
     }
     if cfg.action_bounds.is_none() {

@@ -75,6 +75,24 @@ pub enum ProprioInput {
     TokenAndQueries,
 }
 
+impl ProprioInput {
+    /// The choice a policy's `vla.json` `proprio_to_queries` records.
+    pub fn of(to_queries: bool) -> Self {
+        if to_queries {
+            ProprioInput::TokenAndQueries
+        } else {
+            ProprioInput::Token
+        }
+    }
+
+    /// The flag value, as `--proprio-input` takes it.
+    pub fn name(self) -> String {
+        use clap::ValueEnum;
+        self.to_possible_value()
+            .map_or_else(String::new, |v| v.get_name().to_owned())
+    }
+}
+
 /// The tokenizer kinds `tokenizer.json` holds.
 #[derive(
     Debug,

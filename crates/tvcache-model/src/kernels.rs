@@ -349,7 +349,8 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
         // Past its last visible key a row's probabilities are zero in every head (a masked
         // score's exponential is exactly 0): the sums skip them, to the same bits.
         let start = Instant::now();
-        let visible: Vec<usize> = (rows.clone())
+        let visible: Vec<usize> = rows
+            .clone()
             .map(|i| visible_keys(&input.mask[i * n_k..(i + 1) * n_k]))
             .collect();
         let mut cpu = start.elapsed();

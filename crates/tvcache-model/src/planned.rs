@@ -36,8 +36,7 @@ pub struct KvStorage {
     values: Vec<Vec<f32>>,
     /// `(bos, tail)` of the slots' columns; a query with another layout lays them out again.
     columns: (usize, usize),
-    /// Values of one key/value head's visual columns `hd`, and `L_v`.
-    head_dim: usize,
+    /// `L_v`.
     visual: usize,
     /// The captured rows' probabilities of the layer being run, reused from layer to layer and
     /// step to step.
@@ -145,7 +144,6 @@ impl Llama {
             keys: (0..cfg.layers).map(|_| zeros()).collect(),
             values: (0..cfg.layers).map(|_| zeros()).collect(),
             columns: (0, 0),
-            head_dim: cfg.head_dim,
             visual: visual_tokens,
             probs: Vec::new(),
         };
@@ -599,13 +597,11 @@ impl KvStorage {
             return;
         }
         let (old_bos, old_tail) = self.columns;
-        let (hd, visual) = (self.head_dim, self.visual);
+        let visual = self.visual;
         let old = kernels::padded_keys(old_bos + visual + old_tail);
         let new = kernels::padded_keys(bos + visual + tail);
         for slot in self.keys.iter_mut().chain(self.values.iter_mut()) {
-            let rows = slot.len() / old;
-            debug_assert_eq!(rows % hd, 0);
-            let mut moved = vec![0.0f32; rows * new];
+            let mut moved = vec![0.0f32; slot.len() / old * new];
             for (to, from) in moved.chunks_exact_mut(new).zip(slot.chunks_exact(old)) {
                 to[bos..bos + visual].copy_from_slice(&from[old_bos..old_bos + visual]);
             }
