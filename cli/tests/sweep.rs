@@ -292,6 +292,50 @@ fn a_different_configuration_is_refused_naming_the_field() {
 }
 
 #[test]
+fn episodes_shorter_than_the_warm_up_still_get_their_tables_and_plots() {
+    // Four frames of a reach episode: no query is timed (the first 10 are warm-up).
+    let data = scratch("short-episode");
+    let episode = data.join("reach").join("ep_100");
+    std::fs::create_dir_all(&episode).unwrap();
+    let source = root().join("fixtures/episodes/reach/ep_100");
+    for t in 0..4 {
+        let name = format!("frame_{t:03}.png");
+        std::fs::copy(source.join(&name), episode.join(&name)).unwrap();
+    }
+    let mut json: Value =
+        serde_json::from_str(&std::fs::read_to_string(source.join("episode.json")).unwrap())
+            .unwrap();
+    for field in ["actions", "proprio"] {
+        json[field].as_array_mut().unwrap().truncate(4);
+    }
+    json["success"] = Value::Bool(false);
+    json["success_step"] = Value::Null;
+    std::fs::write(episode.join("episode.json"), json.to_string()).unwrap();
+    let out = scratch("short-episode-out");
+    let o = tvcache(&[
+        "sweep",
+        "--episodes",
+        data.to_str().unwrap(),
+        "--methods",
+        "tvcache",
+        "--retentions",
+        "0.5",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for file in [
+        "tables/main.md",
+        "tables/main_timing.md",
+        "plots/pareto_fidelity.svg",
+        "plots/pareto_fidelity_latency_timing.svg",
+        "plots/routing_overhead_timing.svg",
+    ] {
+        assert!(out.join(file).is_file(), "{file} not written");
+    }
+}
+
+#[test]
 fn bad_flags_exit_1_with_one_line_naming_the_value() {
     let out = scratch("bad");
     let check = |flag: &str, value: &str| {

@@ -16,6 +16,10 @@
 //!   `docs/results/closed_loop.md` (needs the driver's Python environment; never part of the
 //!   tests).
 //!
+//! - `cross-width`: the `tvcache` binary's deterministic outputs on one episode natively and
+//!   under QEMU's user-mode emulator with CPU models without AVX-512 (`Haswell`) and without
+//!   AVX2 (`qemu64`), compared exactly (needs `qemu-x86_64`; never part of the tests).
+//!
 //! xtask runs the `tvcache` binary through `cargo run` and depends on no workspace crate, so
 //! building it never builds burn.
 
@@ -23,6 +27,7 @@
 
 mod cargo;
 mod closed_loop;
+mod cross_width;
 mod drift;
 mod flops_table;
 mod peer;
@@ -30,6 +35,7 @@ mod reproduce;
 
 pub use cargo::{cargo, cargo_stdout};
 pub use closed_loop::{ClosedLoopArgs, Z95, closed_loop, kendall_tau_b, wilson_interval};
+pub use cross_width::{CrossWidthArgs, cross_width, first_difference, without_timing};
 pub use drift::{check_generated, is_timing};
 pub use flops_table::{MARKER, flops_tables, scaled_counts, schedule_spec};
 pub use peer::bench_peer;

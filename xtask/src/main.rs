@@ -1,5 +1,5 @@
 //! `cargo xtask ci` | `cargo xtask reproduce [--check]` | `cargo xtask bench-peer` |
-//! `cargo xtask closed-loop`.
+//! `cargo xtask closed-loop` | `cargo xtask cross-width`.
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -23,9 +23,12 @@ fn main() -> ExitCode {
         ["closed-loop", rest @ ..] => {
             xtask::ClosedLoopArgs::parse(root, rest).and_then(|a| xtask::closed_loop(root, &a))
         }
+        ["cross-width", rest @ ..] => {
+            xtask::CrossWidthArgs::parse(root, rest).and_then(|a| xtask::cross_width(root, &a))
+        }
         _ => {
             eprintln!(
-                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer | cargo xtask closed-loop [--episodes-per-task N] [--vanilla-episodes-per-task M] [--seed-start S] [--query-every Q] [--max-env-steps H] [--shard I/N] [--python PATH] [--work DIR] [--report-only]"
+                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer | cargo xtask closed-loop [--episodes-per-task N] [--vanilla-episodes-per-task M] [--seed-start S] [--query-every Q] [--max-env-steps H] [--shard I/N] [--python PATH] [--work DIR] [--report-only] | cargo xtask cross-width [--cpus Haswell,qemu64] [--episode DIR] [--retentions R]"
             );
             return ExitCode::from(2);
         }

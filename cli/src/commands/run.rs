@@ -19,7 +19,8 @@ pub struct RunArgs {
     #[command(flatten)]
     pub replay: ReplayArgs,
     /// Method: vanilla, vla-cache, tvcache, vla-cache+head, vla-cache+layer (caching), fastv,
-    /// sparsevlm, divprune, vla-pruner, fastvla, adp, flashvla, specprune-vla (pruning).
+    /// sparsevlm, divprune, vla-pruner, fastvla, adp, flashvla, specprune-vla, efficientvla
+    /// (pruning).
     #[arg(long, default_value = "tvcache")]
     pub method: String,
     /// Token-retention ratio r in (0, 1] (the paper evaluates 0.5, 0.25, 0.125).

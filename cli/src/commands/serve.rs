@@ -21,7 +21,8 @@ pub struct ServeArgs {
     #[arg(long, default_value = "fixtures/model")]
     model: PathBuf,
     /// Method: vanilla, vla-cache, tvcache, vla-cache+head, vla-cache+layer (caching), fastv,
-    /// sparsevlm, divprune, vla-pruner, fastvla, adp, flashvla, specprune-vla (pruning).
+    /// sparsevlm, divprune, vla-pruner, fastvla, adp, flashvla, specprune-vla, efficientvla
+    /// (pruning).
     #[arg(long, default_value = "tvcache")]
     method: String,
     /// Action rows the client executes per query (the motion signals of adp and specprune-vla

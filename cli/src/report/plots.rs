@@ -168,11 +168,16 @@ fn build(entries: &[Entry]) -> Result<Vec<(&'static str, Chart)>> {
                 })
                 .collect();
             let all: Vec<(f64, f64)> = entries.iter().map(|e| (x(e), y(e))).collect();
-            series.push(Series {
-                name: "Pareto front (all cells)".into(),
-                points: pareto_front(&all),
-                reference: true,
-            });
+            // No front without a finite point: a latency axis of a sweep whose episodes are all
+            // shorter than the warm-up has none.
+            let front = pareto_front(&all);
+            if !front.is_empty() {
+                series.push(Series {
+                    name: "Pareto front (all cells)".into(),
+                    points: front,
+                    reference: true,
+                });
+            }
             series
         };
         charts.push((

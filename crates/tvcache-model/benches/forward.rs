@@ -3,9 +3,11 @@
 //!
 //! `cargo bench -p tvcache-model --bench forward` prints, for the reference-size backbone and
 //! the bundled policy's, for the full forward and for plans reusing 50 / 75 / 87.5 % of the
-//! visual tokens from the first layer on and from the middle layer on: median latency, exact FLOPs, the FLOPs reduction and latency speedup against the
-//! full forward measured in the same run, and their ratio (latency speedup ÷ FLOPs reduction;
-//! the paper's OpenVLA-OFT gets 1.44× from 2.45×, i.e. 0.59).
+//! visual tokens from the first layer on and from the middle layer on: median latency, exact
+//! FLOPs, the FLOPs reduction and the latency speedup against the full forward, and their ratio
+//! (latency speedup ÷ FLOPs reduction; the paper's OpenVLA-OFT gets 1.44× from 2.45×, i.e.
+//! 0.59). Every plan runs once per round, in turn; a plan's speedup is the median over the
+//! rounds of the full forward's time ÷ the plan's in the same round.
 //!
 //! `… --bench forward -- --peer DIR` is the burn half of the peer benchmark
 //! (`cargo xtask bench-peer`): for the reference-size backbone (`bench`) and the bundled
@@ -34,7 +36,8 @@ use tvcache_types::{Plan, TokenLayout};
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 const WARMUP: usize = 3;
-const RUNS: usize = 15;
+/// Rounds timed, every plan once per round (after [`WARMUP`]); odd, so a median is a sample.
+const RUNS: usize = 31;
 /// Training steps timed (after one warm-up step) for the peer comparison.
 const TRAIN_STEPS: usize = 6;
 /// OpenVLA-OFT's and the bundled policy's training batch.
@@ -202,14 +205,14 @@ fn print_table(setup: &Setup, rows: &[Measured]) {
             .unwrap_or(1)
     );
     let med = |m: &Measured| median(&m.samples).unwrap_or(f64::NAN);
-    let (base_ms, base_flops) = (med(&rows[0]), rows[0].flops as f64);
+    let base_flops = rows[0].flops as f64;
     println!(
         "{:<34} {:>11} {:>10} {:>11} {:>9} {:>11}",
         "plan", "median ms", "GFLOPs", "FLOPs red.", "speedup", "efficiency"
     );
     for m in rows {
         let reduction = base_flops / m.flops as f64;
-        let speedup = base_ms / med(m);
+        let speedup = paired_speedup(&rows[0].samples, &m.samples);
         println!(
             "{:<34} {:>11.2} {:>10.3} {:>10.2}× {:>8.2}× {:>11.2}",
             m.name,
@@ -221,8 +224,16 @@ fn print_table(setup: &Setup, rows: &[Measured]) {
         );
     }
     println!(
-        "(efficiency = latency speedup ÷ FLOPs reduction; target ≥ 0.9, paper: 1.44 / 2.45 = 0.59)"
+        "(speedup = median over the rounds of the full forward's time ÷ the plan's in the same round; efficiency = speedup ÷ FLOPs reduction; target ≥ 0.9, paper: 1.44 / 2.45 = 0.59)"
     );
+}
+
+/// The median over the rounds of `full[i] / plan[i]`: each plan against the full forward of
+/// its own round, a fraction of a second earlier, so a slow stretch of a shared machine that
+/// spans the round divides out.
+fn paired_speedup(full: &[f64], plan: &[f64]) -> f64 {
+    let ratios: Vec<f64> = full.iter().zip(plan).map(|(f, p)| f / p).collect();
+    median(&ratios).unwrap_or(f64::NAN)
 }
 
 /// Writes what the PyTorch side needs for `setup` into `dir`.

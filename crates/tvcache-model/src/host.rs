@@ -269,12 +269,25 @@ fn add_assign(a: &mut [f32], b: &[f32]) {
     }
 }
 
-/// The SwiGLU gate of rows holding gate and up side by side (`[rows, 2m]` → `[rows, m]`).
+/// The SwiGLU gate of rows holding gate and up side by side (`[rows, 2m]` → `[rows, m]`), rows
+/// split over the thread pool. Between the projections before and after it, a pass on one
+/// thread would leave the other idle long enough to fall asleep, and waking it costs more than
+/// the pass.
 fn swiglu_rows(gate_up: &[f32], m: usize) -> Vec<f32> {
+    use rayon::prelude::*;
     let mut out = vec![0.0f32; gate_up.len() / 2];
-    for (row, o) in gate_up.chunks_exact(2 * m).zip(out.chunks_exact_mut(m)) {
-        kernels::swiglu_into(&row[..m], &row[m..], o);
+    if out.is_empty() {
+        return out;
     }
+    let rows = out.len() / m;
+    let per = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
+    out.par_chunks_mut(per * m)
+        .zip(gate_up.par_chunks(per * 2 * m))
+        .for_each(|(out, gate_up)| {
+            for (row, o) in gate_up.chunks_exact(2 * m).zip(out.chunks_exact_mut(m)) {
+                kernels::swiglu_into(&row[..m], &row[m..], o);
+            }
+        });
     out
 }
 

@@ -725,10 +725,37 @@ impl PackedWeight {
 
 /// `x·W` for `x` `[n, d]` row-major: `[n, m]`. Every output is one chain of fused multiply-adds
 /// over `k = 0..d` in order, whatever the vector width (burn-flex's gemm sums the same way while
-/// `d` fits one of its blocks, so at this repository's sizes the two agree to the bit). The rows
-/// are split over the thread pool.
+/// `d` fits one of its blocks, so at this repository's sizes the two agree to the bit). The work
+/// is split over the thread pool by rows or by column panels ([`Split`]).
 pub fn matmul(x: &[f32], n: usize, w: &PackedWeight) -> Vec<f32> {
     matmul_on(x, n, w, Width::Widest)
+}
+
+/// How [`matmul`] shares a product among `threads` threads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Split {
+    /// Every thread takes whole blocks of rows and every column panel: each reads all of the
+    /// weight.
+    Rows,
+    /// Every thread takes a range of column panels and every row: each reads its part of the
+    /// weight only.
+    Panels,
+}
+
+impl Split {
+    /// The split whose busiest thread has the fewest (row block, panel) pairs; at a tie, panels,
+    /// which read the weight once between the threads instead of once per thread (a plan that
+    /// computes few tokens is otherwise bound by reading the weights).
+    fn of(n: usize, panels: usize, threads: usize) -> Split {
+        let blocks = n.div_ceil(MATMUL_ROWS);
+        let by_rows = blocks.div_ceil(threads) * panels;
+        let by_panels = panels.div_ceil(threads) * blocks;
+        if by_panels <= by_rows {
+            Split::Panels
+        } else {
+            Split::Rows
+        }
+    }
 }
 
 fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, width: Width) -> Vec<f32> {
@@ -737,41 +764,69 @@ fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, width: Width) -> Vec<f32> {
     if out.is_empty() {
         return out;
     }
-    // Whole blocks of rows per thread; a short input, or a product too small to pay for
-    // handing half to another thread (below 2¹⁹ multiply-adds, our choice: measured on the
-    // bundled model's projections with the forward inside the pool, where a split costs a
-    // join rather than a wake-up), stays on one.
+    // A product too small to pay for handing part of it to another thread (below 2¹⁹
+    // multiply-adds, our choice: measured on the bundled model's projections with the forward
+    // inside the pool, where a split costs a join rather than a wake-up) stays on one.
     let threads = if n * w.d * w.m < 1 << 19 {
         1
     } else {
         rayon::current_num_threads().max(1)
     };
-    let chunk = n.div_ceil(threads).div_ceil(MATMUL_ROWS).max(1) * MATMUL_ROWS;
+    let panels = w.m.div_ceil(PANEL);
     use rayon::prelude::*;
-    out.par_chunks_mut(chunk * w.m)
-        .enumerate()
-        .for_each(|(t, out)| {
-            let rows = out.len() / w.m;
-            let first = t * chunk;
-            dispatch(
-                MatmulRows {
-                    x: &x[first * w.d..(first + rows) * w.d],
-                    w,
-                    rows,
-                    out,
-                },
-                width,
-            );
-        });
+    let run = |rows: Range<usize>, panels: Range<usize>, out: Vec<&mut [f32]>| {
+        dispatch(
+            MatmulRows {
+                x: &x[rows.start * w.d..rows.end * w.d],
+                w,
+                panels,
+                out,
+            },
+            width,
+        );
+    };
+    match Split::of(n, panels, threads) {
+        Split::Rows => {
+            let chunk = n.div_ceil(threads).div_ceil(MATMUL_ROWS).max(1) * MATMUL_ROWS;
+            out.par_chunks_mut(chunk * w.m)
+                .enumerate()
+                .for_each(|(t, out)| {
+                    let first = t * chunk;
+                    let rows = first..first + out.len() / w.m;
+                    run(rows, 0..panels, out.chunks_exact_mut(w.m).collect());
+                });
+        }
+        Split::Panels => {
+            let per = panels.div_ceil(threads);
+            let parts = panels.div_ceil(per);
+            // Each row cut at the panel ranges' column boundaries; part t takes the t-th piece
+            // of every row.
+            let mut pieces: Vec<Vec<&mut [f32]>> =
+                (0..parts).map(|_| Vec::with_capacity(n)).collect();
+            for row in out.chunks_exact_mut(w.m) {
+                let mut rest = row;
+                for (t, part) in pieces.iter_mut().enumerate() {
+                    let cols = ((t + 1) * per * PANEL).min(w.m) - t * per * PANEL;
+                    let (piece, tail) = rest.split_at_mut(cols);
+                    part.push(piece);
+                    rest = tail;
+                }
+            }
+            pieces.into_par_iter().enumerate().for_each(|(t, out)| {
+                run(0..n, t * per..((t + 1) * per).min(panels), out);
+            });
+        }
+    }
     out
 }
 
-/// A contiguous range of a matmul's rows.
+/// Rows of a matmul against a range of the weight's column panels: `out[i]` is row `i`'s
+/// columns of those panels.
 struct MatmulRows<'a> {
     x: &'a [f32],
     w: &'a PackedWeight,
-    rows: usize,
-    out: &'a mut [f32],
+    panels: Range<usize>,
+    out: Vec<&'a mut [f32]>,
 }
 
 impl WithSimd for MatmulRows<'_> {
@@ -791,17 +846,20 @@ impl WithSimd for MatmulRows<'_> {
 
 impl MatmulRows<'_> {
     #[inline(always)]
-    fn run<S: Simd, const R: usize>(self, simd: S) {
+    fn run<S: Simd, const R: usize>(mut self, simd: S) {
         let (d, m) = (self.w.d, self.w.m);
+        let n = self.out.len();
         let regs = PANEL / S::F32_LANES;
         let zero = simd.splat_f32s(0.0);
         let mut lanes = [0.0f32; PANEL];
-        for p in 0..m.div_ceil(PANEL) {
+        let first = self.panels.start;
+        for p in self.panels.clone() {
             let (panel, _) = S::as_simd_f32s(&self.w.data[p * d * PANEL..(p + 1) * d * PANEL]);
             let width = (m - p * PANEL).min(PANEL);
+            let at = (p - first) * PANEL;
             let mut i = 0;
-            while i < self.rows {
-                let rows = (self.rows - i).min(R);
+            while i < n {
+                let rows = (n - i).min(R);
                 // A short last block repeats its last row; only real rows are written.
                 let x: [&[f32]; R] = std::array::from_fn(|r| {
                     let row = i + r.min(rows - 1);
@@ -820,8 +878,7 @@ impl MatmulRows<'_> {
                 for (r, sums) in acc.iter().enumerate().take(rows) {
                     let (out_regs, _) = S::as_mut_simd_f32s(&mut lanes);
                     out_regs.copy_from_slice(&sums[..regs]);
-                    let at = (i + r) * m + p * PANEL;
-                    self.out[at..at + width].copy_from_slice(&lanes[..width]);
+                    self.out[i + r][at..at + width].copy_from_slice(&lanes[..width]);
                 }
                 i += rows;
             }
@@ -980,7 +1037,17 @@ mod tests {
 
     #[test]
     fn matmul_is_the_k_ordered_sum_at_every_width() {
-        for (n, d, m) in [(13, 37, 70), (1, 5, 3), (8, 96, 32), (9, 16, 33)] {
+        // The last three are split over the threads: by panels, by rows (3 panels), by panels
+        // with a short last part.
+        for (n, d, m) in [
+            (13, 37, 70),
+            (1, 5, 3),
+            (8, 96, 32),
+            (9, 16, 33),
+            (76, 256, 688),
+            (301, 96, 96),
+            (40, 128, 330),
+        ] {
             let x = values(n * d, 8);
             let w = values(d * m, 9);
             let packed = PackedWeight::new(&w, d, m);
@@ -1002,6 +1069,16 @@ mod tests {
                 assert_eq!(got, want, "{n}×{d}×{m} at {width:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_matmul_is_split_where_the_busiest_thread_does_least() {
+        // 76 rows (10 blocks) × 22 panels: 5 × 22 by rows against 11 × 10 by panels.
+        assert_eq!(Split::of(76, 22, 2), Split::Panels);
+        // 3 panels do not share evenly: 19 × 3 by rows against 2 × 38 by panels.
+        assert_eq!(Split::of(301, 3, 2), Split::Rows);
+        // One thread: the same work either way.
+        assert_eq!(Split::of(301, 3, 1), Split::Panels);
     }
 
     /// Split by row blocks, with the head-averaged sums: the same output and kept rows, to the
