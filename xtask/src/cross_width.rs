@@ -19,6 +19,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use serde_json::Value;
 
+use crate::reproduce::copy_files;
 use crate::{cargo_stdout, check_generated};
 
 /// The emulator, and how to install it.
@@ -109,14 +110,16 @@ fn run_all(root: &Path, args: &CrossWidthArgs, binary: &Path, scratch: &Path) ->
         .file_name()
         .map_or_else(|| "episode".into(), |n| n.to_string_lossy().into_owned());
     let episodes = scratch.join("episodes");
-    copy_dir(&args.episode, &episodes.join(&name))?;
+    copy_files(&args.episode, &episodes.join(&name))?;
     let native = scratch.join("native");
     outputs(root, args, binary, &[], &episodes, &native, "native")?;
     for cpu in &args.cpus {
         let out = scratch.join(cpu);
         let wrapper = [QEMU.to_owned(), "-cpu".to_owned(), cpu.clone()];
         outputs(root, args, binary, &wrapper, &episodes, &out, cpu)?;
-        let files = compare(&native, &out).with_context(|| format!("-cpu {cpu} against native"))?;
+        let files = compare(&native, &out).with_context(|| {
+            format!("-cpu {cpu} against native (\"committed\" below is the native run, \"fresh\" the emulated one)")
+        })?;
         println!("-cpu {cpu}: {files} deterministic outputs identical to the native run's");
     }
     Ok(())
@@ -140,19 +143,6 @@ fn build(root: &Path) -> Result<PathBuf> {
         .filter(|m| m["reason"] == "compiler-artifact" && m["target"]["name"] == "tvcache")
         .find_map(|m| m["executable"].as_str().map(PathBuf::from))
         .context("cargo build: no `tvcache` executable reported")
-}
-
-/// Copies the files of `from` into `to`, created.
-fn copy_dir(from: &Path, to: &Path) -> Result<()> {
-    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
-    for entry in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
-        let entry = entry.with_context(|| format!("reading {}", from.display()))?;
-        if entry.file_type().is_ok_and(|t| t.is_file()) {
-            std::fs::copy(entry.path(), to.join(entry.file_name()))
-                .with_context(|| format!("copying {}", entry.path().display()))?;
-        }
-    }
-    Ok(())
 }
 
 /// Runs sweep, eval and viz through `wrapper` (empty: natively) into `out`.

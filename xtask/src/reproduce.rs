@@ -196,7 +196,7 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
 const FIGURES: &str = "figures";
 
 /// Copies the regular, non-hidden files of `from` (if it exists) into `to`, created.
-fn copy_files(from: &Path, to: &Path) -> Result<usize> {
+pub(crate) fn copy_files(from: &Path, to: &Path) -> Result<usize> {
     std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
     if !from.is_dir() {
         return Ok(0);
