@@ -72,8 +72,18 @@ per camera from its orientation at reset: image-up with a negative world z).
 as they are. The default ``corner4`` is the closest fixed view that shows the
 gripper and the task objects of every MT10 task.
 
+Start and action noise (both off by default). ``--start-noise M`` moves the
+hand's start by a uniform offset of up to M metres per axis (clipped to the
+mocap range) before the env's reset; ``--action-noise SIGMA`` executes the
+expert's action plus Gaussian noise of that standard deviation (clipped to
+[-1, 1]) while recording the expert's clean action, as DART (Laskey et al.,
+CoRL 2017) does. Both widen the states a demonstration visits beyond the
+expert's own path from the task's fixed start. The ``source`` field names
+the noise used. Both are drawn from their own generator seeded with the
+episode's seed; the bundled fixtures and policy are recorded without them.
+
 Determinism: the same arguments give byte-identical files (seeded task
-variation via the goal-observable constructor, no other randomness, numbers
+variation via the goal-observable constructor, the noise above from the seed, numbers
 written as the shortest decimal that round-trips to float32, PNGs written by
 Pillow with ``optimize=True`` and no time stamp).
 """
@@ -92,6 +102,7 @@ CONTROL_HZ = 80  # Meta-World v3: frame_skip 5 x timestep 0.0025 s
 IMAGE_SIZE = 224
 AFTER_SUCCESS_SECONDS = 0.1  # 2 ticks at 20 Hz, 8 at 80 Hz
 METAWORLD_VERSION = "3.1.1"
+NOISE_STREAM = 0x5EED  # second word of the noise generator's seed (any fixed value)
 
 # MT10 task -> natural-language instruction.
 INSTRUCTIONS = {
@@ -177,6 +188,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--camera", default="corner4",
                    help="camera name, or several comma-separated (then frames are "
                         "frame_{t:03}_{camera}.png and episode.json lists cameras)")
+    p.add_argument("--start-noise", type=float, default=0.0, metavar="M",
+                   help="start the hand at a random offset of up to M metres on each axis "
+                        "from the task's start (uniform, drawn from the seed)")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="execute the expert's action plus Gaussian noise of this standard "
+                        "deviation (drawn from the seed); the recorded action stays the "
+                        "expert's (DART)")
     p.add_argument("--out", required=True, type=Path, help="dataset directory to write")
     a = p.parse_args(argv)
 
@@ -197,6 +215,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not cams or len(set(cams)) != len(cams):
         p.error(f"--camera: expected distinct names, got {a.camera!r}")
     a.cameras = cams
+    for flag, value in (("--start-noise", a.start_noise), ("--action-noise", a.action_noise)):
+        if not (value >= 0.0 and value < float("inf")):
+            p.error(f"{flag} must be a finite number >= 0, got {value}")
     return a
 
 
@@ -267,6 +288,12 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
     env = make_env(task, seed, args.cameras)
     policy = ENV_POLICY_MAP[task]()
     renderer = mujoco.Renderer(env.model, IMAGE_SIZE, IMAGE_SIZE)
+    # Its own stream per seed, apart from the env's: the task's variation is unchanged.
+    rng = np.random.default_rng([seed, NOISE_STREAM])
+    if args.start_noise > 0.0:
+        offset = rng.uniform(-args.start_noise, args.start_noise, size=3)
+        env.hand_init_pos = np.clip(np.asarray(env.hand_init_pos) + offset,
+                                    env.mocap_low, env.mocap_high)
     obs, _ = env.reset()
     flip = {cam: upside_down(env, cam) for cam in args.cameras}
 
@@ -282,6 +309,9 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
         row = [f32(v) for v in np.clip(policy.get_action(obs), -1.0, 1.0)]
         actions.append(row)
         action = np.asarray(row, dtype=np.float32)
+        if args.action_noise > 0.0:
+            noise = rng.normal(0.0, args.action_noise, size=action.shape)
+            action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)
         for _ in range(args.repeat):
             obs, _reward, _terminated, _truncated, info = env.step(action)
             if success_step is None and info["success"]:
@@ -302,6 +332,11 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
             name = f"frame_{t:03}_{cam}.png" if multi else f"frame_{t:03}.png"
             Image.fromarray(img).save(ep_dir / name, format="PNG", optimize=True)
     cam_text = ", ".join(args.cameras)
+    noise_text = "".join([
+        f", hand start within {args.start_noise:g} m" if args.start_noise > 0.0 else "",
+        f", executed with action noise sigma {args.action_noise:g} (recorded actions clean)"
+        if args.action_noise > 0.0 else "",
+    ])
     meta = {
         "instruction": INSTRUCTIONS[task],
         "task": task,
@@ -312,7 +347,7 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
         "image_size": [IMAGE_SIZE, IMAGE_SIZE],
         **({"cameras": args.cameras} if multi else {}),
         "source": f"metaworld=={METAWORLD_VERSION} scripted expert, "
-                  f"camera{'s' if multi else ''} {cam_text}",
+                  f"camera{'s' if multi else ''} {cam_text}{noise_text}",
         "renderer": f"mujoco=={mujoco.__version__} MUJOCO_GL={backend}",
         "actions": actions,
         "proprio": proprio,

@@ -36,12 +36,18 @@ pub fn action_ranges<'a>(actions: impl IntoIterator<Item = &'a [f32]>) -> Vec<f6
 }
 
 /// The ranges the rule divides by: a task's own spread, floored at 1 % of the dataset's spread
-/// of the same dimension, so a dimension the task barely moves (a gripper held shut, a height
-/// held constant) does not turn a tiny absolute error into a huge relative one.
-pub fn floored_ranges(task: &[f64], dataset: &[f64]) -> Vec<f64> {
+/// of the same dimension and at 1 % of the policy's action range there (`policy`, its stored
+/// bounds `high − low`, when it has them), so a dimension the task barely moves (a gripper held
+/// shut, a height held constant) does not turn a tiny absolute error into a huge relative one,
+/// also when the dataset holds that one task only.
+pub fn floored_ranges(task: &[f64], dataset: &[f64], policy: Option<&[f64]>) -> Vec<f64> {
     task.iter()
         .zip(dataset)
-        .map(|(&t, &d)| t.max(0.01 * d).max(1e-6))
+        .enumerate()
+        .map(|(d, (&t, &all))| {
+            let own = policy.and_then(|p| p.get(d)).copied().unwrap_or(0.0);
+            t.max(0.01 * all).max(0.01 * own).max(1e-6)
+        })
         .collect()
 }
 
@@ -108,8 +114,17 @@ mod tests {
         let r = action_ranges(rows.iter().map(Vec::as_slice));
         assert_eq!(r, vec![2.0, 1e-6]);
         // The constant dimension is floored at 1 % of the dataset's spread of 4.
-        let r = floored_ranges(&r, &[2.0, 4.0]);
+        let r = floored_ranges(&r, &[2.0, 4.0], None);
         assert_eq!(r, vec![2.0, 0.04]);
+        // A dataset that holds the dimension constant too: the policy's range of 2 floors it.
+        assert_eq!(
+            floored_ranges(&[2.0, 1e-6], &[2.0, 1e-6], Some(&[2.0, 2.0])),
+            vec![2.0, 0.02]
+        );
+        assert_eq!(
+            floored_ranges(&[2.0, 1e-6], &[2.0, 1e-6], None),
+            vec![2.0, 1e-6]
+        );
         let rule = MatchRule {
             tolerance: 0.1,
             gripper: None,

@@ -97,12 +97,19 @@ impl Session {
                 .iter()
                 .flat_map(|e| e.actions.iter().map(Vec::as_slice)),
         );
+        // The policy's action range per dimension, from the bounds it normalises with.
+        let policy: Option<Vec<f64>> = cfg.action_bounds.as_ref().map(|(lo, hi)| {
+            lo.iter()
+                .zip(hi)
+                .map(|(&l, &h)| (f64::from(h) - f64::from(l)).max(0.0))
+                .collect()
+        });
         let mut ranges = vec![Vec::new(); dataset.episodes.len()];
         for (_, idx) in &tasks {
             let rows = idx
                 .iter()
                 .flat_map(|&i| dataset.episodes[i].actions.iter().map(Vec::as_slice));
-            let task_ranges = floored_ranges(&action_ranges(rows), &everything);
+            let task_ranges = floored_ranges(&action_ranges(rows), &everything, policy.as_deref());
             for &i in idx {
                 ranges[i] = task_ranges.clone();
             }
