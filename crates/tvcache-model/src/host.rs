@@ -106,9 +106,11 @@ impl Projection {
         }
     }
 
-    /// `x·W + b` for `rows` rows, the bias added after the product as burn's `linear` adds it.
-    fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
-        let mut out = kernels::matmul(x, rows, &self.weight);
+    /// `x·W + b` for the rows of `x` into `out`, on the calling thread, the bias added after
+    /// the product as burn's `linear` adds it.
+    fn forward_into(&self, x: &[f32], out: &mut [f32]) {
+        let rows = x.len() / self.weight.rows();
+        kernels::matmul_serial_into(x, rows, &self.weight, out);
         if let Some(bias) = &self.bias {
             for row in out.chunks_exact_mut(self.weight.cols()) {
                 for (o, &b) in row.iter_mut().zip(bias) {
@@ -116,7 +118,11 @@ impl Projection {
                 }
             }
         }
-        out
+    }
+
+    /// Multiply-adds per row.
+    fn macs(&self) -> usize {
+        self.weight.rows() * self.weight.cols()
     }
 }
 
@@ -193,35 +199,52 @@ impl HostModel {
     /// Layer `l`'s normed input projected to Q, K, V, rotated at `positions` (the positions of
     /// the `n` rows of each of the `batch` sequences in `h`).
     ///
+    /// Norm, projection and rotation are row by row, so the rows are shared among the pool's
+    /// threads in one parallel region ([`kernels::rows_per_task`]); only the copy into the
+    /// head-major layout follows on one thread.
+    ///
     /// # Shapes
     /// - h: `[B·n, d]` → q `[B, N_H, n, hd]`, k and v `[B, N_KV, n, hd]`
     pub(crate) fn qkv(&self, l: usize, h: &[f32], batch: usize, positions: &[usize]) -> Qkv {
+        use rayon::prelude::*;
         let cfg = &self.config;
-        let (heads, kv, hd) = (cfg.heads, cfg.kv_heads, cfg.head_dim);
+        let (heads, kv, hd, d) = (cfg.heads, cfg.kv_heads, cfg.head_dim, cfg.hidden);
         let n = positions.len();
-        let x = self.layers[l].input_norm.forward(h);
-        let rows = self.layers[l].qkv.forward(&x, batch * n);
+        let layer = &self.layers[l];
         let width = (heads + 2 * kv) * hd;
+        let mut rows = vec![0.0f32; batch * n * width];
+        let per = kernels::rows_per_task(batch * n, layer.qkv.macs());
+        h.par_chunks(per * d)
+            .zip(rows.par_chunks_mut(per * width))
+            .enumerate()
+            .for_each(|(t, (h, out))| {
+                let x = layer.input_norm.forward(h);
+                layer.qkv.forward_into(&x, out);
+                let mut x = vec![0.0f32; hd];
+                for (i, row) in out.chunks_exact_mut(width).enumerate() {
+                    let p = positions[(t * per + i) % n];
+                    let cos = &self.rope.cos[p * hd..][..hd];
+                    let sin = &self.rope.sin[p * hd..][..hd];
+                    // Q's heads and K's, each rotated in place.
+                    for head in row[..(heads + kv) * hd].chunks_exact_mut(hd) {
+                        x.copy_from_slice(head);
+                        rope(&x, cos, sin, head);
+                    }
+                }
+            });
         let mut q = vec![0.0f32; batch * heads * n * hd];
         let mut k = vec![0.0f32; batch * kv * n * hd];
         let mut v = vec![0.0f32; batch * kv * n * hd];
         for b in 0..batch {
-            for (i, &p) in positions.iter().enumerate() {
+            for i in 0..n {
                 let row = &rows[(b * n + i) * width..][..width];
-                let cos = &self.rope.cos[p * hd..][..hd];
-                let sin = &self.rope.sin[p * hd..][..hd];
                 for h in 0..heads {
                     let dst = ((b * heads + h) * n + i) * hd;
-                    rope(&row[h * hd..][..hd], cos, sin, &mut q[dst..dst + hd]);
+                    q[dst..dst + hd].copy_from_slice(&row[h * hd..][..hd]);
                 }
                 for g in 0..kv {
                     let dst = ((b * kv + g) * n + i) * hd;
-                    rope(
-                        &row[(heads + g) * hd..][..hd],
-                        cos,
-                        sin,
-                        &mut k[dst..dst + hd],
-                    );
+                    k[dst..dst + hd].copy_from_slice(&row[(heads + g) * hd..][..hd]);
                     v[dst..dst + hd].copy_from_slice(&row[(heads + kv + g) * hd..][..hd]);
                 }
             }
@@ -233,18 +256,41 @@ impl HostModel {
     /// `h += down(silu(gate(x)) ⊙ up(x))` with `x` the post-attention norm of `h`. Returns the
     /// attention sub-layer's output `o_proj(attn)`.
     ///
+    /// Every step is row by row, so the rows are shared among the pool's threads in one
+    /// parallel region ([`kernels::rows_per_task`]): one wake-up of the other thread per layer
+    /// for all four projections, not one per projection.
+    ///
     /// # Shapes
     /// - h: `[rows, d]`, attn: `[rows, N_H·hd]` → `[rows, d]`
     pub(crate) fn finish(&self, l: usize, h: &mut [f32], attn: &[f32], rows: usize) -> Vec<f32> {
+        use rayon::prelude::*;
         let layer = &self.layers[l];
-        let m = self.config.intermediate;
-        let attn_out = layer.o.forward(attn, rows);
-        add_assign(h, &attn_out);
-        let x = layer.post_norm.forward(h);
-        let gate_up = layer.gate_up.forward(&x, rows);
-        let gated = swiglu_rows(&gate_up, m);
-        let down = layer.down.forward(&gated, rows);
-        add_assign(h, &down);
+        let (d, m) = (self.config.hidden, self.config.intermediate);
+        let mut attn_out = vec![0.0f32; rows * d];
+        if rows == 0 {
+            return attn_out;
+        }
+        let a = attn.len() / rows;
+        let macs = layer.o.macs() + layer.gate_up.macs() + layer.down.macs();
+        let per = kernels::rows_per_task(rows, macs);
+        h.par_chunks_mut(per * d)
+            .zip(attn.par_chunks(per * a))
+            .zip(attn_out.par_chunks_mut(per * d))
+            .for_each(|((h, attn), attn_out)| {
+                let n = h.len() / d;
+                layer.o.forward_into(attn, attn_out);
+                add_assign(h, attn_out);
+                let x = layer.post_norm.forward(h);
+                let mut gate_up = vec![0.0f32; n * 2 * m];
+                layer.gate_up.forward_into(&x, &mut gate_up);
+                let mut gated = vec![0.0f32; n * m];
+                for (row, o) in gate_up.chunks_exact(2 * m).zip(gated.chunks_exact_mut(m)) {
+                    kernels::swiglu_into(&row[..m], &row[m..], o);
+                }
+                let mut down = vec![0.0f32; n * d];
+                layer.down.forward_into(&gated, &mut down);
+                add_assign(h, &down);
+            });
         attn_out
     }
 }
@@ -267,28 +313,6 @@ fn add_assign(a: &mut [f32], b: &[f32]) {
     for (x, &y) in a.iter_mut().zip(b) {
         *x += y;
     }
-}
-
-/// The SwiGLU gate of rows holding gate and up side by side (`[rows, 2m]` → `[rows, m]`), rows
-/// split over the thread pool. Between the projections before and after it, a pass on one
-/// thread would leave the other idle long enough to fall asleep, and waking it costs more than
-/// the pass.
-fn swiglu_rows(gate_up: &[f32], m: usize) -> Vec<f32> {
-    use rayon::prelude::*;
-    let mut out = vec![0.0f32; gate_up.len() / 2];
-    if out.is_empty() {
-        return out;
-    }
-    let rows = out.len() / m;
-    let per = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
-    out.par_chunks_mut(per * m)
-        .zip(gate_up.par_chunks(per * 2 * m))
-        .for_each(|(out, gate_up)| {
-            for (row, o) in gate_up.chunks_exact(2 * m).zip(out.chunks_exact_mut(m)) {
-                kernels::swiglu_into(&row[..m], &row[m..], o);
-            }
-        });
-    out
 }
 
 /// burn's RMSNorm on every `d = γ.len()` row of `x`: `x / √(mean(x²) + ε) · γ`, the sum of
@@ -347,6 +371,58 @@ mod tests {
                     "{g} vs {want}"
                 );
             }
+        }
+    }
+
+    /// The row regions split rows across sequences and across threads (here 54 rows of two
+    /// sequences of 27 in tasks of 24, 24 and 6, so a task starts inside a sequence); on one
+    /// thread or three, the hidden states are the same bits, and they match burn's ops.
+    #[test]
+    fn row_regions_give_the_same_bits_on_any_thread_count() {
+        use burn::tensor::{Device, Distribution, Tensor};
+
+        use crate::init::Init;
+        use crate::llama::OpsPath;
+
+        let cfg = LlamaConfig {
+            hidden: 96,
+            intermediate: 200,
+            head_dim: 16,
+            ..crate::llama::tests::small_config()
+        };
+        let device = Device::flex();
+        let model = Llama::random(cfg, &mut Init::new(5), &device);
+        let positions: Vec<usize> = (0..40).filter(|p| p % 3 != 1).collect();
+        assert_eq!(positions.len(), 27);
+        let embeds = Tensor::<3>::random(
+            [2, positions.len(), cfg.hidden],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a thread pool");
+            pool.install(|| {
+                // Both regions of a layer split at three threads, neither at one.
+                let layer = &model.host().layers[0];
+                let after = layer.o.macs() + layer.gate_up.macs() + layer.down.macs();
+                let per = if threads == 1 { 54 } else { 24 };
+                assert_eq!(kernels::rows_per_task(54, layer.qkv.macs()), per);
+                assert_eq!(kernels::rows_per_task(54, after), per);
+                host_f32(model.forward_plain_at(embeds.clone(), &positions, 30))
+            })
+        };
+        let one = on(1);
+        let three = on(3);
+        assert_eq!(
+            one.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            three.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
+        let want = host_f32(model.forward_ops_with(embeds, &positions, 30, OpsPath::Burn));
+        for (i, (x, y)) in three.iter().zip(&want).enumerate() {
+            assert!((x - y).abs() < 1e-5, "hidden[{i}]: {x} vs {y}");
         }
     }
 

@@ -758,16 +758,52 @@ impl Split {
     }
 }
 
+/// Work too small to pay for handing part of it to another thread stays on one: below 2¹⁹
+/// multiply-adds (our choice: measured on the bundled model's projections with the forward
+/// inside the pool, where a split costs a join rather than a wake-up).
+pub(crate) const SPLIT_MIN_MACS: usize = 1 << 19;
+
+/// Rows per task when `n` rows of `macs_per_row` multiply-adds each are shared among the pool's
+/// threads: whole blocks of [`MATMUL_ROWS`], as even as they go, or all `n` on one task when
+/// the work is below [`SPLIT_MIN_MACS`] (at least 1, so it can size chunks).
+pub(crate) fn rows_per_task(n: usize, macs_per_row: usize) -> usize {
+    rows_per_task_among(n, macs_per_row, rayon::current_num_threads().max(1))
+}
+
+/// [`rows_per_task`] for `threads` threads.
+fn rows_per_task_among(n: usize, macs_per_row: usize, threads: usize) -> usize {
+    if threads == 1 || n * macs_per_row < SPLIT_MIN_MACS {
+        return n.max(1);
+    }
+    n.div_ceil(MATMUL_ROWS).div_ceil(threads).max(1) * MATMUL_ROWS
+}
+
+/// [`matmul`] of `n` rows on the calling thread only, into `out` (`[n, m]`): for a parallel
+/// region that has already shared the rows out. The same sums, so the same bits.
+pub(crate) fn matmul_serial_into(x: &[f32], n: usize, w: &PackedWeight, out: &mut [f32]) {
+    assert_eq!(x.len(), n * w.d, "[{n}, {}] inputs", w.d);
+    assert_eq!(out.len(), n * w.m, "[{n}, {}] outputs", w.m);
+    if out.is_empty() {
+        return;
+    }
+    dispatch(
+        MatmulRows {
+            x,
+            w,
+            panels: 0..w.m.div_ceil(PANEL),
+            out: out.chunks_exact_mut(w.m).collect(),
+        },
+        Width::Widest,
+    );
+}
+
 fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, width: Width) -> Vec<f32> {
     assert_eq!(x.len(), n * w.d, "[{n}, {}] inputs", w.d);
     let mut out = vec![0.0f32; n * w.m];
     if out.is_empty() {
         return out;
     }
-    // A product too small to pay for handing part of it to another thread (below 2¹⁹
-    // multiply-adds, our choice: measured on the bundled model's projections with the forward
-    // inside the pool, where a split costs a join rather than a wake-up) stays on one.
-    let threads = if n * w.d * w.m < 1 << 19 {
+    let threads = if n * w.d * w.m < SPLIT_MIN_MACS {
         1
     } else {
         rayon::current_num_threads().max(1)
@@ -1069,6 +1105,21 @@ mod tests {
                 assert_eq!(got, want, "{n}×{d}×{m} at {width:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_region_shares_whole_blocks_of_rows() {
+        // 78 rows (a plan's 1 + 32 + 45) of 0.77 M multiply-adds on two threads: 5 and 5 blocks.
+        assert_eq!(rows_per_task_among(78, 770_000, 2), 40);
+        // 301 rows: 38 blocks, 19 each.
+        assert_eq!(rows_per_task_among(301, 770_000, 2), 152);
+        // 9 rows: two blocks, one each, the second of 1 row.
+        assert_eq!(rows_per_task_among(9, 1 << 17, 2), 8);
+        // Below 2¹⁹ multiply-adds, or on one thread: one task of every row.
+        assert_eq!(rows_per_task_among(78, 6_000, 2), 78);
+        assert_eq!(rows_per_task_among(301, 770_000, 1), 301);
+        // No rows: a chunk size of 1 (a parallel region over nothing).
+        assert_eq!(rows_per_task_among(0, 770_000, 2), 1);
     }
 
     #[test]

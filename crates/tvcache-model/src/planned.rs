@@ -259,8 +259,11 @@ impl Llama {
                 computed: n_c,
                 tail,
             };
-            shape.write(&mut storage.keys[l], &fresh.k, &r.computed);
-            shape.write(&mut storage.values[l], &fresh.v, &r.computed);
+            shape.write(
+                (&mut storage.keys[l], &mut storage.values[l]),
+                (&fresh.k, &fresh.v),
+                &r.computed,
+            );
             // Every visual token a key (caching, or nothing dropped yet): the slot is the
             // kernel's input; otherwise the kept tokens' columns are gathered.
             let every = n_keyed == layout.visual;
@@ -536,17 +539,23 @@ impl KvShape {
         kernels::padded_keys(self.bos + self.visual + self.tail)
     }
 
-    /// Writes the fresh rows into the slot's columns: BOS, the `computed` visual tokens, the
-    /// tail.
+    /// Writes the fresh keys' and values' rows into their slots' columns: BOS, the `computed`
+    /// visual tokens, the tail. The key/value heads of both are written in one parallel region:
+    /// between the projections before and the attention after, a copy on one thread would leave
+    /// the other idle long enough to fall asleep.
     ///
     /// # Shapes
-    /// - slot: `[N_KV, hd, stride]`; fresh: `[N_KV, fresh, hd]`
-    fn write(&self, slot: &mut [f32], fresh: &[f32], computed: &[usize]) {
+    /// - slots: `[N_KV, hd, stride]` each; fresh: `[N_KV, fresh, hd]` each
+    fn write(
+        &self,
+        (keys, values): (&mut [f32], &mut [f32]),
+        (fresh_k, fresh_v): (&[f32], &[f32]),
+        computed: &[usize],
+    ) {
+        use rayon::prelude::*;
         let (hd, rows, n) = (self.hd, self.fresh(), self.stride());
         let tail_column = self.bos + self.visual;
-        for h in 0..self.kv_heads {
-            let slot = &mut slot[h * hd * n..(h + 1) * hd * n];
-            let fresh = &fresh[h * rows * hd..(h + 1) * rows * hd];
+        let head = |slot: &mut [f32], fresh: &[f32]| {
             let mut column = |column: usize, row: usize| {
                 for (d, &x) in fresh[row * hd..(row + 1) * hd].iter().enumerate() {
                     slot[d * n + column] = x;
@@ -561,7 +570,14 @@ impl KvShape {
             for t in 0..self.tail {
                 column(tail_column + t, self.bos + self.computed + t);
             }
-        }
+        };
+        let slots = keys
+            .par_chunks_mut(hd * n)
+            .chain(values.par_chunks_mut(hd * n));
+        let fresh = fresh_k
+            .par_chunks(rows * hd)
+            .chain(fresh_v.par_chunks(rows * hd));
+        slots.zip(fresh).for_each(|(slot, fresh)| head(slot, fresh));
     }
 
     /// The layer's keys (or values) transposed for the attention kernel when only the `keyed`
