@@ -19,11 +19,12 @@ expert's action, add those episodes to the training data, fine-tune, repeat. Eve
    state (``metaworld.policies``), and writes the rollout as an episode in the format of
    ``docs/episodes.md`` under ``WORK/episodes/round_<r>/``: ``actions`` are the expert's
    labels, ``"labels": "expert"`` says so, ``success`` is the rollout's, and the rows the
-   policy actually executed are kept in the extra field ``executed_actions``;
+   policy actually executed are kept in the extra field ``executed_actions``, and the
+   object's and goal's positions as ``privileged`` (as the recorder's ``--privileged``);
 4. fine-tunes with ``tvcache train --init <previous policy>`` on everything under
    ``WORK/episodes/`` (the expert data, linked in once, and every round so far) into
    ``WORK/train_<r>/``; ``tvcache train`` keeps failed rollouts because their labels are the
-   expert's.
+   expert's. A policy with an auxiliary head keeps training it with ``--aux-weight W``.
 
 With ``--beta B`` the expert's labels are executed instead of the policy's rows for a whole
 query with probability ``B * 0.5 ** (r - 1)`` (DAgger's mixture policy). The default 0 runs the
@@ -112,6 +113,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--paraphrases", type=Path, default=None,
                    help="tvcache train --paraphrases FILE for every round")
     p.add_argument("--seed", type=int, default=0, help="tvcache train --seed")
+    p.add_argument("--aux-weight", type=float, default=0.0,
+                   help="tvcache train --aux-weight (a policy with an auxiliary head); the "
+                        "rollouts always record the object and goal positions as `privileged`")
     p.add_argument("--tvcache", type=Path,
                    default=Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
                    / "release" / "tvcache",
@@ -161,6 +165,8 @@ def config_of(a: argparse.Namespace) -> dict:
         "batch_size": a.batch_size,
         "paraphrases": None if a.paraphrases is None else str(a.paraphrases.resolve()),
         "seed": a.seed,
+        # Only when set, so a work directory made before the flag existed still matches.
+        **({"aux_weight": a.aux_weight} if a.aux_weight else {}),
     }
 
 
@@ -254,7 +260,7 @@ def rollout(policy, task: str, seed: int, args, beta: float, rnd: random.Random,
 
     sim = ev.Sim(task, seed, args.camera)
     expert = ENV_POLICY_MAP[task]()
-    frames, proprio, labels, executed = [], [], [], []
+    frames, proprio, privileged, labels, executed = [], [], [], [], []
     success_step = None
     try:
         ack, _ = ev.ask(policy, {"__ctrl__": "episode_start"})
@@ -275,6 +281,7 @@ def rollout(policy, task: str, seed: int, args, beta: float, rnd: random.Random,
             act = label if use_expert else [rec.f32(v) for v in np.clip(row, sim.low, sim.high)]
             frames.append(frame)
             proprio.append([rec.f32(v) for v in sim.obs[:4]])
+            privileged.append([rec.f32(v) for v in (*sim.obs[4:7], *sim.obs[36:39])])
             labels.append(label)
             executed.append(act)
             action = np.asarray(act, dtype=np.float32)
@@ -297,6 +304,7 @@ def rollout(policy, task: str, seed: int, args, beta: float, rnd: random.Random,
         "labels": "expert",
         "actions": labels,
         "proprio": proprio,
+        "privileged": privileged,
         "executed_actions": executed,
     }
     return frames, meta
@@ -369,6 +377,8 @@ def train(args, r: int, init: Path, episodes: Path, work: Path) -> tuple[Path, f
            "--checkpoint-every", str(args.checkpoint_every), "--seed", str(args.seed)]
     if args.paraphrases is not None:
         cmd += ["--paraphrases", str(args.paraphrases)]
+    if args.aux_weight > 0.0:
+        cmd += ["--aux-weight", str(args.aux_weight)]
     if (out / "checkpoints" / "latest.json").exists():
         cmd.append("--resume")
     print("+ " + " ".join(cmd), file=sys.stderr, flush=True)

@@ -62,7 +62,9 @@ observation at frame t, hand x, y, z and gripper opening), ``source``
 ("metaworld==3.1.1 scripted expert, camera <name>"), plus two fields a reader
 may ignore: ``success_step`` (index of the action row after which success was
 first reported, or null) and ``renderer``. With more than one camera also
-``cameras``.
+``cameras``. With ``--privileged`` also ``privileged`` (T x 6: the object's and
+the goal's x, y, z at frame t, observation values 4:7 and 36:39, which no
+policy receives; the target of ``tvcache train --aux-weight``).
 
 Cameras. Meta-World's fixed cameras ``corner``, ``corner2``, ``corner3`` and
 ``corner4`` are defined with their image "up" pointing down in the world, so
@@ -195,6 +197,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="execute the expert's action plus Gaussian noise of this standard "
                         "deviation (drawn from the seed); the recorded action stays the "
                         "expert's (DART)")
+    p.add_argument("--privileged", action="store_true",
+                   help="also write each frame's object and goal positions (observation "
+                        "values 4:7 and 36:39) as the episode's `privileged` field, the "
+                        "target of `tvcache train --aux-weight`")
     p.add_argument("--out", required=True, type=Path, help="dataset directory to write")
     a = p.parse_args(argv)
 
@@ -301,11 +307,13 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
     frames: list[dict[str, np.ndarray]] = []
     actions: list[list[float]] = []
     proprio: list[list[float]] = []
+    privileged: list[list[float]] = []
     success_step = None
     for t in range(args.max_steps):
         frames.append({cam: render_camera(renderer, env, cam, flip[cam])
                        for cam in args.cameras})
         proprio.append([f32(v) for v in obs[:4]])
+        privileged.append([f32(v) for v in (*obs[4:7], *obs[36:39])])
         row = [f32(v) for v in np.clip(policy.get_action(obs), -1.0, 1.0)]
         actions.append(row)
         action = np.asarray(row, dtype=np.float32)
@@ -351,6 +359,7 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
         "renderer": f"mujoco=={mujoco.__version__} MUJOCO_GL={backend}",
         "actions": actions,
         "proprio": proprio,
+        **({"privileged": privileged} if args.privileged else {}),
     }
     # episode.json last: a directory holding it is a complete episode.
     (ep_dir / "episode.json").write_text(dump_episode_json(meta), encoding="utf-8")

@@ -544,3 +544,74 @@ fn eval_image_swap_uses_the_other_episodes_picture() {
     assert!(overall["image_swap_error"].is_null(), "{overall}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--aux-weight` trains an auxiliary head on every episode's `privileged` rows and keeps it
+/// through `--init`; an episode without them, or a policy without the head under `--init`, is
+/// refused with the file named and nothing written.
+#[test]
+fn aux_weight_trains_a_head_on_the_privileged_state() {
+    let dir = scratch("train-aux");
+    let data = reach_with_failures(&dir, &[]);
+    // Privileged rows in ep_100 only.
+    let path = data.join("ep_100/episode.json");
+    let mut v = json(&path);
+    let rows = v["actions"].as_array().unwrap().len();
+    let privileged: Vec<[f64; 3]> = (0..rows).map(|t| [0.01 * t as f64, 0.2, -0.1]).collect();
+    v["privileged"] = serde_json::json!(privileged);
+    std::fs::write(&path, v.to_string()).unwrap();
+    let out = dir.join("missing");
+    let o = train_on(
+        data.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "2",
+        &["--aux-weight", "1"],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(
+        err.contains("ep_101") && err.contains("episode.json") && err.contains("privileged"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written for a refused run");
+
+    // Both episodes with privileged rows: the head is trained and saved.
+    let path = data.join("ep_101/episode.json");
+    let mut v = json(&path);
+    let rows = v["actions"].as_array().unwrap().len();
+    v["privileged"] = serde_json::json!(vec![[0.3, 0.1, 0.0]; rows]);
+    std::fs::write(&path, v.to_string()).unwrap();
+    let aux = dir.join("aux");
+    let o = train_on(
+        data.to_str().unwrap(),
+        aux.to_str().unwrap(),
+        "2",
+        &["--aux-weight", "1"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let vla = json(&aux.join("model/vla.json"));
+    assert_eq!(vla["aux_dim"], 3);
+    assert_eq!(json(&aux.join("train.json"))["optim"]["aux_weight"], 1.0);
+
+    // Fine-tuning keeps training it; a policy without the head cannot.
+    let model = aux.join("model");
+    let mut args = vec!["--init", model.to_str().unwrap(), "--aux-weight", "0.5"];
+    let tuned = dir.join("tuned");
+    let o = train_on(data.to_str().unwrap(), tuned.to_str().unwrap(), "2", &args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let plain = dir.join("plain");
+    let o = train_on(data.to_str().unwrap(), plain.to_str().unwrap(), "2", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let plain_model = plain.join("model");
+    args[1] = plain_model.to_str().unwrap();
+    let refused = dir.join("refused");
+    let o = train_on(
+        data.to_str().unwrap(),
+        refused.to_str().unwrap(),
+        "2",
+        &args,
+    );
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("aux_dim"), "{}", stderr(&o));
+    assert!(!refused.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -39,6 +39,7 @@ pub fn run(args: &InitModelArgs) -> Result<()> {
         None,
         std::iter::empty(),
         args.seed,
+        false,
         &Backend::default().device(),
     )?;
     model

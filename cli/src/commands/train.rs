@@ -84,6 +84,12 @@ pub struct TrainArgs {
     /// tokenizer learns their words too; one kept by --init does not.
     #[arg(long, value_name = "FILE")]
     paraphrases: Option<PathBuf>,
+    /// Also train an auxiliary head on the visual tokens to predict every episode's
+    /// `privileged` state, with this weight on its L1 loss beside the action loss (0: no
+    /// head). It is never run at inference; it makes the image's tokens carry what the state
+    /// says (e.g. where the goal is), which the action queries can then read.
+    #[arg(long, default_value_t = 0.0)]
+    aux_weight: f64,
     /// Continue from the newest checkpoint in --out.
     #[arg(long)]
     resume: bool,
@@ -140,6 +146,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     if !(args.lr.is_finite() && args.lr > 0.0) {
         bail!("--lr: {} must be positive", args.lr);
     }
+    if !(args.aux_weight.is_finite() && args.aux_weight >= 0.0) {
+        bail!("--aux-weight: {} must be 0 or positive", args.aux_weight);
+    }
     if !(args.control_hz.is_finite() && args.control_hz > 0.0) {
         bail!("--control-hz: {} must be positive", args.control_hz);
     }
@@ -166,7 +175,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     let device = Trainer::device(Backend::default().device());
     let mut init = match &args.init {
-        Some(dir) => Some(load_init(dir, &args.shape, &ds, &device)?),
+        Some(dir) => Some(load_init(dir, &args.shape, args.aux_weight, &ds, &device)?),
         None => None,
     };
     let (low, high) = match &init {
@@ -196,6 +205,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             final_lr_fraction: 0.1,
             weight_decay: args.weight_decay,
             grad_clip: 1.0,
+            aux_weight: args.aux_weight,
         },
         action_low: low,
         action_high: high,
@@ -237,7 +247,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             None => {
                 let bounds = Some((config.action_low.clone(), config.action_high.clone()));
                 let extra = config.paraphrases.values().flatten().map(String::as_str);
-                random_model(&ds, &config.shape, bounds, extra, config.seed, &device)?
+                let aux = config.optim.aux_weight > 0.0;
+                random_model(&ds, &config.shape, bounds, extra, config.seed, aux, &device)?
             }
         };
         (Trainer::new(model, config.optim.clone()), 0)
@@ -348,6 +359,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
 fn load_init(
     dir: &Path,
     shape: &ModelShape,
+    aux_weight: f64,
     ds: &Dataset,
     device: &tvcache_model::Device,
 ) -> Result<Vla> {
@@ -399,6 +411,24 @@ fn load_init(
             "--init {}: vla.json has no action_low/action_high, so it is no trained policy",
             dir.display()
         );
+    }
+    if aux_weight > 0.0 {
+        if cfg.aux_dim == 0 {
+            bail!(
+                "--init {}: --aux-weight needs an auxiliary head, and the model has none                  (vla.json aux_dim); train one from random weights",
+                dir.display()
+            );
+        }
+        let missing = ds.episodes.iter().find(|e| {
+            e.privileged.as_ref().and_then(|r| r.first()).map(Vec::len) != Some(cfg.aux_dim)
+        });
+        if let Some(ep) = missing {
+            bail!(
+                "{}: --aux-weight needs `privileged` rows of {} (the model's aux_dim) in every episode",
+                ep.dir.join("episode.json").display(),
+                cfg.aux_dim
+            );
+        }
     }
     crate::replay::check_fits(&model, ds)?;
     Ok(model)

@@ -4,7 +4,10 @@
 use anyhow::{Result, bail};
 use clap::Args;
 use tvcache_episodes::Dataset;
-use tvcache_model::{HfLlamaConfig, LlamaConfig, Tokenizer, Vla, VlaConfig, q99_proprio_bounds};
+use tvcache_model::{
+    HfLlamaConfig, LlamaConfig, Tokenizer, Vla, VlaConfig, q99_privileged_bounds,
+    q99_proprio_bounds,
+};
 use tvcache_types::VisualGrid;
 
 /// The size of a policy; its inputs and outputs come from the episodes.
@@ -138,6 +141,7 @@ pub fn random_model<'a>(
     bounds: Option<(Vec<f32>, Vec<f32>)>,
     extra: impl Iterator<Item = &'a str>,
     seed: u64,
+    aux: bool,
     device: &tvcache_model::Device,
 ) -> Result<Vla> {
     let Some(first) = ds.episodes.first() else {
@@ -174,6 +178,29 @@ pub fn random_model<'a>(
             }
         }
     }
+    // The auxiliary head's target: every episode's privileged state, of one width.
+    let aux_dim = if aux {
+        let width = |e: &tvcache_episodes::Episode| {
+            e.privileged.as_ref().and_then(|r| r.first()).map(Vec::len)
+        };
+        let Some(s) = width(first) else {
+            bail!(
+                "{}: no `privileged` field; --aux-weight needs every episode's privileged state",
+                first.dir.join("episode.json").display()
+            );
+        };
+        if let Some(ep) = ds.episodes.iter().find(|e| width(e) != Some(s)) {
+            bail!(
+                "{}: `privileged` {}, against rows of {s} in {}; --aux-weight needs one width in every episode",
+                ep.dir.join("episode.json").display(),
+                width(ep).map_or("is absent".to_owned(), |w| format!("has rows of {w}")),
+                first.dir.display()
+            );
+        }
+        s
+    } else {
+        0
+    };
     let hf = HfLlamaConfig {
         hidden_size: shape.hidden,
         intermediate_size: shape.intermediate_size(),
@@ -201,6 +228,8 @@ pub fn random_model<'a>(
         gripper_dim: shape.gripper_dim,
         proprio_bounds: q99_proprio_bounds(ds, p)?,
         proprio_to_queries: p > 0 && shape.proprio_input == ProprioInput::TokenAndQueries,
+        aux_dim,
+        aux_bounds: q99_privileged_bounds(ds, aux_dim)?,
     };
     if shape.chunk == 0 {
         bail!("--chunk: 0 must be positive");

@@ -31,6 +31,8 @@ pub struct Episode {
     pub actions: Vec<Vec<f32>>,
     /// `T × P` proprioceptive readings, `P ≥ 1`, all finite.
     pub proprio: Option<Vec<Vec<f32>>>,
+    /// `T × S` privileged simulator state (training-only targets), `S ≥ 1`, all finite.
+    pub privileged: Option<Vec<Vec<f32>>>,
     /// Whether the recorded episode succeeded.
     pub success: Option<bool>,
     /// The environment seed.
@@ -236,6 +238,7 @@ impl EpisodeFile {
             cameras: self.cameras.unwrap_or_default(),
             actions: self.actions,
             proprio: self.proprio,
+            privileged: self.privileged,
             success: self.success,
             seed: self.seed,
             source: self.source,
@@ -258,6 +261,7 @@ mod tests {
             success: None,
             seed: None,
             proprio: None,
+            privileged: None,
             cameras: (!cameras.is_empty()).then(|| cameras.iter().map(|c| c.to_string()).collect()),
             source: None,
             labels: None,

@@ -43,6 +43,10 @@ pub struct EpisodeFile {
     /// `T` rows of `P ≥ 1` proprioceptive numbers.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub proprio: Option<Vec<Vec<f32>>>,
+    /// `T` rows of `S ≥ 1` numbers of simulator state the policy never sees (e.g. object and
+    /// goal positions), for training-only auxiliary targets.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub privileged: Option<Vec<Vec<f32>>>,
     /// Distinct camera names of `[A-Za-z0-9_-]+`; absent for a single unnamed camera.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cameras: Option<Vec<String>>,
@@ -103,6 +107,10 @@ impl EpisodeFile {
                 Some(rows) => Some(numbers(path, "proprio", rows)?),
                 None => None,
             },
+            privileged: match raw.privileged.flatten() {
+                Some(rows) => Some(numbers(path, "privileged", rows)?),
+                None => None,
+            },
             cameras: raw.cameras.flatten(),
             source: raw.source.flatten(),
             labels: raw.labels.flatten(),
@@ -111,7 +119,7 @@ impl EpisodeFile {
 
     /// Checks every rule of the format that needs no frame file; `path` names the file in
     /// errors. The checks run in field order: instruction, fps, image_size, actions, proprio,
-    /// cameras, task.
+    /// privileged, cameras, task.
     pub(crate) fn check(&self, path: &Path) -> Result<(), EpisodeError> {
         let invalid = |field, value: String, problem: &str| EpisodeError::Invalid {
             path: path.to_path_buf(),
@@ -164,6 +172,17 @@ impl EpisodeFile {
                 });
             }
             check_table(path, "proprio", proprio)?;
+        }
+        if let Some(privileged) = &self.privileged {
+            if privileged.len() != self.actions.len() {
+                return Err(EpisodeError::RowCount {
+                    path: path.to_path_buf(),
+                    field: "privileged",
+                    rows: privileged.len(),
+                    expected: self.actions.len(),
+                });
+            }
+            check_table(path, "privileged", privileged)?;
         }
         if let Some(cameras) = &self.cameras {
             if cameras.is_empty() {
@@ -386,6 +405,17 @@ mod tests {
             &with("proprio", Some("[[1, 2], [3]]")),
             Err("ep/episode.json: field \"proprio\": row 1 has 1 numbers, expected 2"),
         );
+        check(
+            &with("privileged", Some("[[1, 2, 3]]")),
+            Err("ep/episode.json: field \"privileged\": 1 rows but \"actions\" has 2"),
+        );
+        check(
+            &with("privileged", Some("[[1, 2], [3, \"x\"]]")),
+            Err(
+                "ep/episode.json: field \"privileged\": value \"x\" at row 1, column 1 is not a finite number",
+            ),
+        );
+        check(&with("privileged", Some("[[1, 2], [3, 4]]")), Ok(()));
     }
 
     #[test]
@@ -514,6 +544,7 @@ mod tests {
                     task: flag.then(|| "pick-place".to_owned()),
                     success: Some(flag),
                     seed,
+                    privileged: (proprio > 1).then(|| p.clone()),
                     proprio: (proprio > 0).then_some(p),
                     cameras: flag.then(|| vec!["corner".to_owned(), "wrist".to_owned()]),
                     source: None,

@@ -97,6 +97,7 @@ pub(crate) fn episode_json(file: &EpisodeFile) -> Result<String, serde_json::Err
         success,
         seed,
         proprio,
+        privileged,
         cameras,
         source,
         labels,
@@ -118,6 +119,9 @@ pub(crate) fn episode_json(file: &EpisodeFile) -> Result<String, serde_json::Err
     }
     if let Some(proprio) = proprio {
         fields.push(("proprio", table(proprio)?));
+    }
+    if let Some(privileged) = privileged {
+        fields.push(("privileged", table(privileged)?));
     }
     if let Some(cameras) = cameras {
         fields.push(("cameras", list(cameras)?));
@@ -197,6 +201,7 @@ mod tests {
             success: None,
             seed: None,
             proprio: None,
+            privileged: None,
             cameras: None,
             source: None,
             labels: None,

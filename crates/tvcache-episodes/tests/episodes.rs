@@ -51,6 +51,7 @@ fn file(t: usize, cameras: &[&str]) -> EpisodeFile {
         success: Some(true),
         seed: Some(100),
         proprio: Some((0..t).map(|i| vec![i as f32 * 0.1]).collect()),
+        privileged: Some((0..t).map(|i| vec![0.5, i as f32 * -0.2]).collect()),
         cameras: (!cameras.is_empty()).then(|| cameras.iter().map(|c| c.to_string()).collect()),
         source: Some("test".to_owned()),
         labels: None,
@@ -145,6 +146,7 @@ fn a_written_episode_reads_back_field_for_field_and_byte_for_byte() {
     assert_eq!((episode.len(), episode.action_dim()), (3, 3));
     assert_eq!(episode.actions, written.actions);
     assert_eq!(episode.proprio, written.proprio);
+    assert_eq!(episode.privileged, written.privileged);
     assert_eq!(
         (
             episode.fps,

@@ -298,6 +298,7 @@ fn train_step(dir: &Path) {
         prompts: prompt.repeat(n),
         proprio: (cfg.proprio_dim > 0).then(|| init.normals(n * cfg.proprio_dim, 0.5)),
         targets: init.normals(n * cfg.chunk * cfg.action_dim, 0.3),
+        aux: None,
     };
     let backbone = *vla.backbone.config();
     let settings = OptimSettings {
@@ -307,6 +308,7 @@ fn train_step(dir: &Path) {
         final_lr_fraction: 0.1,
         weight_decay: 0.01,
         grad_clip: 1.0,
+        aux_weight: 0.0,
     };
     let mut trainer = Trainer::new(vla, settings);
     let mut samples = Vec::new();

@@ -47,7 +47,7 @@ pub use llama::Llama;
 pub use planned::{KvCache, KvStorage, NoProbe, PlannedOutput, Probe, full_attention_entropy};
 pub use tokenizer::{PROMPT_TEMPLATE, Tokenizer, prompt, split_words};
 pub use train::{Batch, OptimSettings, Trainer, l1_loss, learning_rate};
-pub use train_data::{Sample, TrainingData, q99_bounds, q99_proprio_bounds};
+pub use train_data::{Sample, TrainingData, q99_bounds, q99_privileged_bounds, q99_proprio_bounds};
 pub use vla::{Observation, StepOutput, Vla, patchify};
 pub use vla_config::{VlaConfig, VlaFile};
 pub use weights::{

@@ -31,6 +31,14 @@ pub struct OptimSettings {
     pub weight_decay: f64,
     /// Gradients are rescaled to at most this global L2 norm.
     pub grad_clip: f64,
+    /// Weight of the auxiliary head's L1 loss beside the action loss (0: none; a model without
+    /// the head ignores it).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub aux_weight: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// `lr(s) = lr·(s+1)/warmup` during warm-up, then cosine from `lr` down to
@@ -60,6 +68,9 @@ pub struct Batch {
     pub proprio: Option<Vec<f32>>,
     /// `[size, chunk, A]` expert actions, normalised with [`Vla::normalize`], flattened.
     pub targets: Vec<f32>,
+    /// `[size, S]` privileged state, normalised with [`Vla::normalize_aux`], flattened, when
+    /// the model has an auxiliary head.
+    pub aux: Option<Vec<f32>>,
 }
 
 /// `L = mean |â − a|` over batch, chunk steps and action dimensions, on normalised actions
@@ -71,8 +82,15 @@ pub fn l1_loss(predicted: Tensor<3>, target: Tensor<3>) -> Tensor<1> {
     (predicted - target).abs().mean()
 }
 
-/// The batch's normalised predictions and its loss, on `device` (plain or autodiff).
-fn forward(model: &Vla, batch: &Batch, device: &Device) -> Result<Tensor<1>, ModelError> {
+/// The batch's loss on `device` (plain or autodiff): the L1 of the normalised action chunks,
+/// plus `aux_weight` times the L1 of the auxiliary head's normalised privileged state where the
+/// model has that head.
+fn forward(
+    model: &Vla,
+    batch: &Batch,
+    aux_weight: f64,
+    device: &Device,
+) -> Result<Tensor<1>, ModelError> {
     let grid = model.config().grid;
     let (n, pv) = (grid.num_tokens(), grid.patch_values());
     let (b, chunk, a) = (batch.size, model.config().chunk, model.config().action_dim);
@@ -102,12 +120,27 @@ fn forward(model: &Vla, batch: &Batch, device: &Device) -> Result<Tensor<1>, Mod
         None => None,
     };
     let embeds = model.embed_batch(patches, prompt, proprio)?;
-    let predicted = model.predict_batch(embeds);
+    let (predicted, aux) = model.predict_batch_aux(embeds);
     let target = Tensor::<3>::from_data(
         TensorData::new(batch.targets.clone(), [b, chunk, a]),
         device,
     );
-    Ok(l1_loss(predicted, target))
+    let loss = l1_loss(predicted, target);
+    match (aux, &batch.aux) {
+        (Some(aux), Some(values)) if aux_weight > 0.0 => {
+            let s = model.config().aux_dim;
+            if values.len() != b * s {
+                return Err(ModelError::Shape {
+                    what: "batch",
+                    got: format!("{} privileged values", values.len()),
+                    expected: format!("{} privileged values", b * s),
+                });
+            }
+            let target = Tensor::<3>::from_data(TensorData::new(values.clone(), [b, 1, s]), device);
+            Ok(loss + l1_loss(aux, target).mul_scalar(aux_weight))
+        }
+        _ => Ok(loss),
+    }
 }
 
 /// Gives every parameter the id of its position in the module's visiting order, so an
@@ -182,7 +215,7 @@ impl Trainer {
             .model
             .take()
             .expect("the model is only taken out inside step");
-        let loss = match forward(&model, batch, &self.device) {
+        let loss = match forward(&model, batch, self.settings.aux_weight, &self.device) {
             Ok(loss) => loss,
             Err(e) => {
                 self.model = Some(model);
@@ -200,7 +233,7 @@ impl Trainer {
     pub fn loss(&self, batch: &Batch) -> Result<f32, ModelError> {
         let model = self.model().valid();
         let device = model.bos.val().device();
-        Ok(forward(&model, batch, &device)?.into_scalar::<f32>())
+        Ok(forward(&model, batch, self.settings.aux_weight, &device)?.into_scalar::<f32>())
     }
 
     /// Saves AdamW's state (burnpack) to `path`.
@@ -234,6 +267,7 @@ mod tests {
             final_lr_fraction: 0.1,
             weight_decay: 0.0,
             grad_clip: 1.0,
+            aux_weight: 0.0,
         }
     }
 

@@ -38,6 +38,8 @@ pub struct TrainingData {
     /// Per episode, the prompt of each of its instructions.
     prompts: Vec<Vec<Vec<usize>>>,
     proprio: Vec<Option<Vec<Vec<f32>>>>,
+    /// Per episode, its privileged state rows, if recorded.
+    privileged: Vec<Option<Vec<Vec<f32>>>>,
     /// Per episode and frame, the normalised chunk `[chunk · A]`.
     targets: Vec<Vec<Vec<f32>>>,
     groups: Vec<Vec<Sample>>,
@@ -62,6 +64,7 @@ impl TrainingData {
             frames: Vec::new(),
             prompts: Vec::new(),
             proprio: Vec::new(),
+            privileged: Vec::new(),
             targets: Vec::new(),
             groups: Vec::new(),
         };
@@ -113,6 +116,7 @@ impl TrainingData {
             data.frames.push(frames);
             data.prompts.push(prompts);
             data.proprio.push(ep.proprio.clone());
+            data.privileged.push(ep.privileged.clone());
             data.targets.push(targets);
         }
         data.groups = by_len.into_values().collect();
@@ -162,6 +166,7 @@ impl TrainingData {
             prompts: Vec::new(),
             proprio: (model.config().proprio_dim > 0).then(Vec::new),
             targets: Vec::new(),
+            aux: (model.config().aux_dim > 0).then(Vec::new),
         };
         for s in samples {
             let frame = &self.frames[s.episode][s.frame];
@@ -182,6 +187,16 @@ impl TrainingData {
                     });
                 };
                 p.extend(model.normalize_proprio(&rows[s.frame]));
+            }
+            if let Some(aux) = batch.aux.as_mut() {
+                let Some(rows) = &self.privileged[s.episode] else {
+                    return Err(ModelError::Shape {
+                        what: "privileged",
+                        got: format!("none in episode {}", s.episode),
+                        expected: format!("{} values", model.config().aux_dim),
+                    });
+                };
+                aux.extend(model.normalize_aux(&rows[s.frame]));
             }
             batch.targets.extend(&self.targets[s.episode][s.frame]);
         }
@@ -214,12 +229,34 @@ pub fn q99_proprio_bounds(
     ds: &Dataset,
     width: usize,
 ) -> Result<Option<crate::vla_config::Bounds>, ModelError> {
+    q99_row_bounds(ds, width, "proprio", |e| e.proprio.as_deref())
+}
+
+/// [`q99_proprio_bounds`] of the episodes' privileged state (the auxiliary head's target);
+/// `None` for `width` 0 (no auxiliary head), whatever the episodes hold.
+pub fn q99_privileged_bounds(
+    ds: &Dataset,
+    width: usize,
+) -> Result<Option<crate::vla_config::Bounds>, ModelError> {
+    if width == 0 {
+        return Ok(None);
+    }
+    q99_row_bounds(ds, width, "privileged", |e| e.privileged.as_deref())
+}
+
+/// Each column's 1st and 99th percentile over the `rows` of every episode of `ds`.
+fn q99_row_bounds(
+    ds: &Dataset,
+    width: usize,
+    what: &'static str,
+    rows: impl Fn(&tvcache_episodes::Episode) -> Option<&[Vec<f32>]>,
+) -> Result<Option<crate::vla_config::Bounds>, ModelError> {
     let mut columns: Vec<Vec<f64>> = vec![Vec::new(); width];
     for ep in &ds.episodes {
-        for row in ep.proprio.iter().flatten() {
+        for row in rows(ep).into_iter().flatten() {
             if row.len() != width {
                 return Err(ModelError::Shape {
-                    what: "proprio",
+                    what,
                     got: format!("{} values in {}", row.len(), ep.dir.display()),
                     expected: format!("{width} values, as in the first episode"),
                 });
@@ -257,6 +294,7 @@ mod tests {
             frames: Vec::new(),
             prompts: Vec::new(),
             proprio: Vec::new(),
+            privileged: Vec::new(),
             targets: Vec::new(),
             groups: groups
                 .iter()

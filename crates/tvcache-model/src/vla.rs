@@ -41,6 +41,9 @@ pub struct Vla {
     pub action_queries: Param<Tensor<2>>,
     /// `[d, A]` action head.
     pub action_head: Linear,
+    /// `[d, S]` training-only auxiliary head: the privileged state `S` from the mean of the
+    /// visual tokens' final hidden states (`VlaConfig::aux_dim`; never run by [`Vla::step`]).
+    pub aux_head: Option<Linear>,
     #[module(skip)]
     pub(crate) config: VlaConfig,
     #[module(skip)]
@@ -94,6 +97,8 @@ impl Vla {
                 .then(|| init.linear(config.proprio_dim, d, true, device)),
             action_queries: Param::from_tensor(init.matrix(config.chunk, d, emb_std, device)),
             action_head: init.linear(d, config.action_dim, true, device),
+            // Drawn last, so a policy without it gets the same weights as before it existed.
+            aux_head: (config.aux_dim > 0).then(|| init.linear(d, config.aux_dim, true, device)),
             config,
             tokenizer,
         }
@@ -277,12 +282,30 @@ impl Vla {
     /// # Shapes
     /// - embeds: `[B, L, d]` (from [`Vla::embed_batch`]) → `[B, chunk, A]`
     pub fn predict_batch(&self, embeds: Tensor<3>) -> Tensor<3> {
+        self.predict_batch_aux(embeds).0
+    }
+
+    /// [`Vla::predict_batch`] and, with an auxiliary head, its prediction of the normalised
+    /// privileged state from the mean of the visual tokens' final hidden states. Under the
+    /// causal mask the visual rows see only BOS and the image, so that prediction can come
+    /// from the pixels alone.
+    ///
+    /// # Shapes
+    /// - embeds: `[B, L, d]` → `[B, chunk, A]` and `[B, 1, S]`
+    pub fn predict_batch_aux(&self, embeds: Tensor<3>) -> (Tensor<3>, Option<Tensor<3>>) {
         let [_, len, _] = embeds.dims();
         let chunk = self.config.chunk;
         let hidden = self.backbone.forward_plain(embeds, len - chunk);
+        let aux = self.aux_head.as_ref().map(|head| {
+            let n = self.config.grid.num_tokens();
+            // [B, L, d] → [B, L_v, d] → [B, 1, d] → [B, 1, S]
+            head.forward(hidden.clone().narrow(1, 1, n).mean_dim(1))
+        });
         // [B, L, d] → [B, chunk, d] → [B, chunk, A]
-        self.action_head
-            .forward(hidden.narrow(1, len - chunk, chunk))
+        let actions = self
+            .action_head
+            .forward(hidden.narrow(1, len - chunk, chunk));
+        (actions, aux)
     }
 
     /// One control step under `plan`: the embedding, the planned forward (the probe may drop
@@ -346,6 +369,15 @@ impl Vla {
     /// given.
     pub fn normalize_proprio(&self, row: &[f32]) -> Vec<f32> {
         match &self.config.proprio_bounds {
+            None => row.to_vec(),
+            Some((lo, hi)) => normalize_row(row, lo, hi),
+        }
+    }
+
+    /// Maps a privileged-state row into `[-1, 1]` with the auxiliary head's bounds, clamped,
+    /// as [`Vla::normalize`] maps actions.
+    pub fn normalize_aux(&self, row: &[f32]) -> Vec<f32> {
+        match &self.config.aux_bounds {
             None => row.to_vec(),
             Some((lo, hi)) => normalize_row(row, lo, hi),
         }

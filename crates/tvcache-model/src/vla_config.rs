@@ -44,6 +44,20 @@ pub struct VlaFile {
     /// (absent: the token only, as in the bundled policy).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub proprio_to_queries: bool,
+    /// Width of the training-only auxiliary head's target (0, or absent: no such head): the
+    /// episodes' `privileged` state, predicted from the visual tokens' final hidden states.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub aux_dim: usize,
+    /// Per-dimension bounds that map the privileged state into `[-1, 1]` for that head.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aux_low: Option<Vec<f32>>,
+    /// See `aux_low`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aux_high: Option<Vec<f32>>,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// The validated wrapper configuration.
@@ -65,6 +79,10 @@ pub struct VlaConfig {
     pub proprio_bounds: Option<Bounds>,
     /// The proprio embedding is added to every action query as well as given its own token.
     pub proprio_to_queries: bool,
+    /// Width of the auxiliary head's target (0 = no auxiliary head).
+    pub aux_dim: usize,
+    /// Normalisation bounds of the auxiliary target (with `aux_dim > 0`).
+    pub aux_bounds: Option<Bounds>,
 }
 
 impl VlaConfig {
@@ -117,6 +135,27 @@ impl VlaConfig {
                 "a policy without proprio (proprio_dim 0) has nothing to add to its queries",
             ));
         }
+        let aux_bounds = bounds(
+            (&f.aux_low, &f.aux_high),
+            f.aux_dim,
+            ("aux_low", "aux_high"),
+            "aux_low and aux_high need aux_dim values each",
+            &bad,
+        )?;
+        if f.aux_dim == 0 && aux_bounds.is_some() {
+            return Err(bad(
+                "aux_low",
+                format!("{:?}", f.aux_low),
+                "a policy without an auxiliary head (aux_dim 0) has no auxiliary bounds",
+            ));
+        }
+        if f.aux_dim > 0 && aux_bounds.is_none() {
+            return Err(bad(
+                "aux_low",
+                "absent".into(),
+                "an auxiliary head (aux_dim > 0) needs aux_low and aux_high",
+            ));
+        }
         if let Some(g) = f.gripper_dim.filter(|&g| g >= f.action_dim) {
             return Err(bad(
                 "gripper_dim",
@@ -133,6 +172,8 @@ impl VlaConfig {
             gripper_dim: f.gripper_dim,
             proprio_bounds,
             proprio_to_queries: f.proprio_to_queries,
+            aux_dim: f.aux_dim,
+            aux_bounds,
         })
     }
 
@@ -152,6 +193,9 @@ impl VlaConfig {
             proprio_low: self.proprio_bounds.as_ref().map(|b| b.0.clone()),
             proprio_high: self.proprio_bounds.as_ref().map(|b| b.1.clone()),
             proprio_to_queries: self.proprio_to_queries,
+            aux_dim: self.aux_dim,
+            aux_low: self.aux_bounds.as_ref().map(|b| b.0.clone()),
+            aux_high: self.aux_bounds.as_ref().map(|b| b.1.clone()),
         }
     }
 }
@@ -208,6 +252,9 @@ mod tests {
             proprio_low: Some(vec![0.0, 1.0, 2.0]),
             proprio_high: Some(vec![1.0, 1.0, 4.0]),
             proprio_to_queries: true,
+            aux_dim: 0,
+            aux_low: None,
+            aux_high: None,
         }
     }
 
@@ -240,6 +287,56 @@ mod tests {
                 && e.contains("proprio_dim 0"),
             "{e}"
         );
+    }
+
+    /// The auxiliary head's fields round-trip, are left out of the file without a head, and
+    /// need each other.
+    #[test]
+    fn aux_fields_round_trip_and_need_each_other() {
+        let text = serde_json::to_string(&file()).unwrap();
+        assert!(!text.contains("aux"), "{text}");
+        let with = VlaFile {
+            aux_dim: 2,
+            aux_low: Some(vec![-1.0, 0.0]),
+            aux_high: Some(vec![1.0, 0.5]),
+            ..file()
+        };
+        let c = VlaConfig::from_file(&with, "vla.json").unwrap();
+        assert_eq!(c.aux_dim, 2);
+        assert_eq!(c.aux_bounds, Some((vec![-1.0, 0.0], vec![1.0, 0.5])));
+        assert_eq!(c.to_file(), with);
+        let cases = [
+            (
+                VlaFile {
+                    aux_low: None,
+                    aux_high: None,
+                    ..with.clone()
+                },
+                "needs aux_low and aux_high",
+            ),
+            (
+                VlaFile {
+                    aux_dim: 0,
+                    aux_low: Some(Vec::new()),
+                    aux_high: Some(Vec::new()),
+                    ..with.clone()
+                },
+                "aux_dim 0",
+            ),
+            (
+                VlaFile {
+                    aux_high: Some(vec![1.0]),
+                    ..with.clone()
+                },
+                "aux_dim values each",
+            ),
+        ];
+        for (f, reason) in cases {
+            let e = VlaConfig::from_file(&f, "m/vla.json")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("m/vla.json") && e.contains(reason), "{e}");
+        }
     }
 
     #[test]

@@ -56,10 +56,16 @@ impl Vla {
                 out.push(named(name, b.val())?);
             }
         }
-        if let Some(p) = &self.proprio_proj {
-            out.push(named("vla.proprio_proj.weight", p.weight.val())?);
-            if let Some(b) = &p.bias {
-                out.push(named("vla.proprio_proj.bias", b.val())?);
+        let optional = [
+            ("vla.proprio_proj", &self.proprio_proj),
+            ("vla.aux_head", &self.aux_head),
+        ];
+        for (name, layer) in optional {
+            if let Some(p) = layer {
+                out.push(named(&format!("{name}.weight"), p.weight.val())?);
+                if let Some(b) = &p.bias {
+                    out.push(named(&format!("{name}.bias"), b.val())?);
+                }
             }
         }
         Ok(out)
@@ -111,6 +117,11 @@ impl Vla {
                 device,
             )?),
             action_head: linear("vla.action_head", d, config.action_dim)?,
+            aux_head: if config.aux_dim > 0 {
+                Some(linear("vla.aux_head", d, config.aux_dim)?)
+            } else {
+                None
+            },
             backbone,
             config,
             tokenizer,

@@ -1,5 +1,6 @@
 //! Training: the batched forward equals the inference step, a fixed seed gives the same loss
-//! curve, a resumed run continues the same curve, and a small batch is fitted.
+//! curve, a resumed run continues the same curve, a small batch is fitted, and an auxiliary
+//! head learns its target without changing inference.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -33,6 +34,7 @@ fn batch(model: &Vla, samples: &[u8]) -> Batch {
         prompts: Vec::new(),
         proprio: Some(Vec::new()),
         targets: Vec::new(),
+        aux: None,
     };
     for &s in samples {
         let f = frames(s);
@@ -56,6 +58,7 @@ fn settings(steps: usize) -> OptimSettings {
         final_lr_fraction: 0.1,
         weight_decay: 0.01,
         grad_clip: 1.0,
+        aux_weight: 0.0,
     }
 }
 
@@ -192,4 +195,77 @@ fn training_fits_a_small_batch() {
     }
     let after = t.loss(&fixed).unwrap();
     assert!(after < 0.25 * before, "loss {before} → {after}");
+}
+
+/// The auxiliary head is drawn after every other weight and never runs in `step`: a policy with
+/// one acts exactly as the same policy without. Trained on a per-scene target it fits it, and
+/// it survives a save and load.
+#[test]
+fn an_auxiliary_head_learns_its_target_and_never_changes_inference() {
+    let plain_device = Device::flex();
+    let plain = vla(&plain_device);
+    let with = common::vla_with_aux(&PROMPTS, 2, &plain_device);
+    let f = frames(1);
+    let refs: Vec<Frame<'_>> = f.iter().map(|p| Frame::new(8, 12, p).unwrap()).collect();
+    let prompt = plain.encode(PROMPTS[0]);
+    let obs = Observation {
+        frames: &refs,
+        prompt: &prompt,
+        proprio: Some(&[0.1, -0.2]),
+    };
+    let act = |m: &Vla| {
+        let mut cache = m.backbone.new_cache(12, None).unwrap();
+        let mut plan = Plan::compute_all(4, 12);
+        let out = m.step(&obs, &mut plan, &mut cache, &mut NoProbe).unwrap();
+        out.actions
+            .concat()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        act(&plain),
+        act(&with),
+        "the head changes nothing at inference"
+    );
+
+    let device = Trainer::device(Device::flex());
+    let aux_settings = OptimSettings {
+        aux_weight: 1.0,
+        ..settings(150)
+    };
+    let mut t = Trainer::new(
+        common::vla_with_aux(&PROMPTS, 2, &device),
+        aux_settings.clone(),
+    );
+    let mut fixed = batch(t.model(), &[0, 1, 2, 3]);
+    // A target only the image can tell: the scene's number.
+    fixed.aux = Some(
+        [0u8, 1, 2, 3]
+            .iter()
+            .flat_map(|&s| [f32::from(s) / 2.0 - 0.75, 0.5])
+            .collect(),
+    );
+    let without = Batch {
+        aux: None,
+        ..fixed.clone()
+    };
+    let before = t.loss(&fixed).unwrap();
+    assert!(
+        before > t.loss(&without).unwrap(),
+        "the head's L1 adds to the loss"
+    );
+    for s in 0..150 {
+        t.step(&fixed, s).unwrap();
+    }
+    let after = t.loss(&fixed).unwrap();
+    assert!(after < 0.25 * before, "loss {before} → {after}");
+
+    let dir = std::env::temp_dir().join(format!("tvcache-aux-{}", std::process::id()));
+    t.model().save(&dir).unwrap();
+    let loaded = Vla::load(&dir, &device).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert_eq!(loaded.config().aux_dim, 2);
+    let again = Trainer::new(loaded, aux_settings);
+    assert_eq!(again.loss(&fixed).unwrap(), after);
 }

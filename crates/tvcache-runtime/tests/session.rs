@@ -38,6 +38,8 @@ fn model() -> Arc<Vla> {
         gripper_dim: None,
         proprio_bounds: None,
         proprio_to_queries: false,
+        aux_dim: 0,
+        aux_bounds: None,
     };
     let tokenizer = Tokenizer::from_instructions(INSTRUCTIONS);
     let device = Backend::default().device();

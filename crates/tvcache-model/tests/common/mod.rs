@@ -34,6 +34,11 @@ pub const LAYOUT: TokenLayout = TokenLayout {
 /// A policy on [`config`]'s backbone: two cameras of 2×3 patches of 4 px, 3 action dimensions
 /// with bounds, chunks of 2, 2 proprio values, the vocabulary of `instructions`.
 pub fn vla(instructions: &[&str], device: &Device) -> Vla {
+    vla_with_aux(instructions, 0, device)
+}
+
+/// [`vla`] with an auxiliary head of `aux` outputs (bounds `[-1, 1]` each; none for 0).
+pub fn vla_with_aux(instructions: &[&str], aux: usize, device: &Device) -> Vla {
     let grid = VisualGrid::new(2, 3, 4, 2).unwrap();
     let vla_config = VlaConfig {
         grid,
@@ -44,6 +49,8 @@ pub fn vla(instructions: &[&str], device: &Device) -> Vla {
         gripper_dim: None,
         proprio_bounds: None,
         proprio_to_queries: false,
+        aux_dim: aux,
+        aux_bounds: (aux > 0).then(|| (vec![-1.0; aux], vec![1.0; aux])),
     };
     let tok = Tokenizer::from_instructions(instructions.iter().copied());
     Vla::random(config(), vla_config, tok, 5, device)
