@@ -162,27 +162,19 @@ impl EpisodeFile {
             });
         }
         check_table(path, "actions", &self.actions)?;
-        if let Some(proprio) = &self.proprio {
-            if proprio.len() != self.actions.len() {
+        // The optional tables, one row per action row.
+        let tables = [("proprio", &self.proprio), ("privileged", &self.privileged)];
+        for (field, table) in tables {
+            let Some(rows) = table else { continue };
+            if rows.len() != self.actions.len() {
                 return Err(EpisodeError::RowCount {
                     path: path.to_path_buf(),
-                    field: "proprio",
-                    rows: proprio.len(),
+                    field,
+                    rows: rows.len(),
                     expected: self.actions.len(),
                 });
             }
-            check_table(path, "proprio", proprio)?;
-        }
-        if let Some(privileged) = &self.privileged {
-            if privileged.len() != self.actions.len() {
-                return Err(EpisodeError::RowCount {
-                    path: path.to_path_buf(),
-                    field: "privileged",
-                    rows: privileged.len(),
-                    expected: self.actions.len(),
-                });
-            }
-            check_table(path, "privileged", privileged)?;
+            check_table(path, field, rows)?;
         }
         if let Some(cameras) = &self.cameras {
             if cameras.is_empty() {

@@ -178,25 +178,31 @@ impl TrainingData {
             batch
                 .prompts
                 .extend(&self.prompts[s.episode][s.instruction]);
-            if let Some(p) = batch.proprio.as_mut() {
-                let Some(rows) = &self.proprio[s.episode] else {
+            type Normalize = fn(&Vla, &[f32]) -> Vec<f32>;
+            let optional: [(_, _, _, Normalize); 2] = [
+                (
+                    batch.proprio.as_mut(),
+                    &self.proprio,
+                    "proprio",
+                    Vla::normalize_proprio,
+                ),
+                (
+                    batch.aux.as_mut(),
+                    &self.privileged,
+                    "privileged",
+                    Vla::normalize_aux,
+                ),
+            ];
+            for (out, episodes, what, normalize) in optional {
+                let Some(out) = out else { continue };
+                let Some(rows) = &episodes[s.episode] else {
                     return Err(ModelError::Shape {
-                        what: "proprio",
+                        what,
                         got: format!("none in episode {}", s.episode),
-                        expected: format!("{} values", model.config().proprio_dim),
+                        expected: "a row per frame".to_owned(),
                     });
                 };
-                p.extend(model.normalize_proprio(&rows[s.frame]));
-            }
-            if let Some(aux) = batch.aux.as_mut() {
-                let Some(rows) = &self.privileged[s.episode] else {
-                    return Err(ModelError::Shape {
-                        what: "privileged",
-                        got: format!("none in episode {}", s.episode),
-                        expected: format!("{} values", model.config().aux_dim),
-                    });
-                };
-                aux.extend(model.normalize_aux(&rows[s.frame]));
+                out.extend(normalize(model, &rows[s.frame]));
             }
             batch.targets.extend(&self.targets[s.episode][s.frame]);
         }
