@@ -281,7 +281,7 @@ def rollout(policy, task: str, seed: int, args, beta: float, rnd: random.Random,
             act = label if use_expert else [rec.f32(v) for v in np.clip(row, sim.low, sim.high)]
             frames.append(frame)
             proprio.append([rec.f32(v) for v in sim.obs[:4]])
-            privileged.append([rec.f32(v) for v in (*sim.obs[4:7], *sim.obs[36:39])])
+            privileged.append(rec.privileged_row(sim.obs))
             labels.append(label)
             executed.append(act)
             action = np.asarray(act, dtype=np.float32)

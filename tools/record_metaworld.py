@@ -252,6 +252,12 @@ def dump_episode_json(meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def privileged_row(obs) -> list[float]:
+    """The episode's privileged state at one frame: the object's and the goal's x, y, z
+    (observation values 4:7 and 36:39)."""
+    return [f32(v) for v in (*obs[4:7], *obs[36:39])]
+
+
 def make_env(task: str, seed: int, cameras: list[str]):
     """The goal-observable env of task with seed; exits if it is not 80 Hz or lacks a camera."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
@@ -313,7 +319,7 @@ def record_episode(task: str, seed: int, args: argparse.Namespace, backend: str)
         frames.append({cam: render_camera(renderer, env, cam, flip[cam])
                        for cam in args.cameras})
         proprio.append([f32(v) for v in obs[:4]])
-        privileged.append([f32(v) for v in (*obs[4:7], *obs[36:39])])
+        privileged.append(privileged_row(obs))
         row = [f32(v) for v in np.clip(policy.get_action(obs), -1.0, 1.0)]
         actions.append(row)
         action = np.asarray(row, dtype=np.float32)

@@ -419,9 +419,10 @@ fn load_init(
                 dir.display()
             );
         }
-        let missing = ds.episodes.iter().find(|e| {
-            e.privileged.as_ref().and_then(|r| r.first()).map(Vec::len) != Some(cfg.aux_dim)
-        });
+        let missing = ds
+            .episodes
+            .iter()
+            .find(|e| e.privileged_dim() != Some(cfg.aux_dim));
         if let Some(ep) = missing {
             bail!(
                 "{}: --aux-weight needs `privileged` rows of {} (the model's aux_dim) in every episode",

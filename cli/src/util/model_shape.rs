@@ -180,20 +180,18 @@ pub fn random_model<'a>(
     }
     // The auxiliary head's target: every episode's privileged state, of one width.
     let aux_dim = if aux {
-        let width = |e: &tvcache_episodes::Episode| {
-            e.privileged.as_ref().and_then(|r| r.first()).map(Vec::len)
-        };
-        let Some(s) = width(first) else {
+        let Some(s) = first.privileged_dim() else {
             bail!(
                 "{}: no `privileged` field; --aux-weight needs every episode's privileged state",
                 first.dir.join("episode.json").display()
             );
         };
-        if let Some(ep) = ds.episodes.iter().find(|e| width(e) != Some(s)) {
+        if let Some(ep) = ds.episodes.iter().find(|e| e.privileged_dim() != Some(s)) {
             bail!(
                 "{}: `privileged` {}, against rows of {s} in {}; --aux-weight needs one width in every episode",
                 ep.dir.join("episode.json").display(),
-                width(ep).map_or("is absent".to_owned(), |w| format!("has rows of {w}")),
+                ep.privileged_dim()
+                    .map_or("is absent".to_owned(), |w| format!("has rows of {w}")),
                 first.dir.display()
             );
         }

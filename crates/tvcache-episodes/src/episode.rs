@@ -98,6 +98,14 @@ impl Episode {
         self.actions.first().map_or(0, Vec::len)
     }
 
+    /// The privileged-state width `S`, if the episode has that field.
+    pub fn privileged_dim(&self) -> Option<usize> {
+        self.privileged
+            .as_ref()
+            .and_then(|r| r.first())
+            .map(Vec::len)
+    }
+
     /// The number of cameras: the number of names, or 1 for the single unnamed camera.
     pub fn camera_count(&self) -> usize {
         self.cameras.len().max(1)

@@ -723,45 +723,21 @@ impl PackedWeight {
     }
 }
 
-/// `x·W` for `x` `[n, d]` row-major: `[n, m]`. Every output is one chain of fused multiply-adds
-/// over `k = 0..d` in order, whatever the vector width (burn-flex's gemm sums the same way while
-/// `d` fits one of its blocks, so at this repository's sizes the two agree to the bit). The work
-/// is split over the thread pool by rows or by column panels ([`Split`]).
+/// `x·W` for `x` `[n, d]` row-major: `[n, m]`, on the calling thread. Every output is one
+/// chain of fused multiply-adds over `k = 0..d` in order, whatever the vector width (burn-flex's
+/// gemm sums the same way while `d` fits one of its blocks, so at this repository's sizes the
+/// two agree to the bit). The forward shares rows among threads around it
+/// ([`rows_per_task`]).
 pub fn matmul(x: &[f32], n: usize, w: &PackedWeight) -> Vec<f32> {
-    matmul_on(x, n, w, Width::Widest)
-}
-
-/// How [`matmul`] shares a product among `threads` threads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Split {
-    /// Every thread takes whole blocks of rows and every column panel: each reads all of the
-    /// weight.
-    Rows,
-    /// Every thread takes a range of column panels and every row: each reads its part of the
-    /// weight only.
-    Panels,
-}
-
-impl Split {
-    /// The split whose busiest thread has the fewest (row block, panel) pairs; at a tie, panels,
-    /// which read the weight once between the threads instead of once per thread (a plan that
-    /// computes few tokens is otherwise bound by reading the weights).
-    fn of(n: usize, panels: usize, threads: usize) -> Split {
-        let blocks = n.div_ceil(MATMUL_ROWS);
-        let by_rows = blocks.div_ceil(threads) * panels;
-        let by_panels = panels.div_ceil(threads) * blocks;
-        if by_panels <= by_rows {
-            Split::Panels
-        } else {
-            Split::Rows
-        }
-    }
+    let mut out = vec![0.0f32; n * w.m];
+    matmul_on(x, n, w, &mut out, Width::Widest);
+    out
 }
 
 /// Work too small to pay for handing part of it to another thread stays on one: below 2¹⁹
 /// multiply-adds (our choice: measured on the bundled model's projections with the forward
 /// inside the pool, where a split costs a join rather than a wake-up).
-pub(crate) const SPLIT_MIN_MACS: usize = 1 << 19;
+const SPLIT_MIN_MACS: usize = 1 << 19;
 
 /// Rows per task when `n` rows of `macs_per_row` multiply-adds each are shared among the pool's
 /// threads: whole blocks of [`MATMUL_ROWS`], as even as they go, or all `n` on one task when
@@ -778,9 +754,13 @@ fn rows_per_task_among(n: usize, macs_per_row: usize, threads: usize) -> usize {
     n.div_ceil(MATMUL_ROWS).div_ceil(threads).max(1) * MATMUL_ROWS
 }
 
-/// [`matmul`] of `n` rows on the calling thread only, into `out` (`[n, m]`): for a parallel
-/// region that has already shared the rows out. The same sums, so the same bits.
+/// [`matmul`] into `out` (`[n, m]`): for a parallel region that has already shared the rows
+/// out. The same sums, so the same bits.
 pub(crate) fn matmul_serial_into(x: &[f32], n: usize, w: &PackedWeight, out: &mut [f32]) {
+    matmul_on(x, n, w, out, Width::Widest);
+}
+
+fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, out: &mut [f32], width: Width) {
     assert_eq!(x.len(), n * w.d, "[{n}, {}] inputs", w.d);
     assert_eq!(out.len(), n * w.m, "[{n}, {}] outputs", w.m);
     if out.is_empty() {
@@ -790,78 +770,17 @@ pub(crate) fn matmul_serial_into(x: &[f32], n: usize, w: &PackedWeight, out: &mu
         MatmulRows {
             x,
             w,
-            panels: 0..w.m.div_ceil(PANEL),
             out: out.chunks_exact_mut(w.m).collect(),
         },
-        Width::Widest,
+        width,
     );
 }
 
-fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, width: Width) -> Vec<f32> {
-    assert_eq!(x.len(), n * w.d, "[{n}, {}] inputs", w.d);
-    let mut out = vec![0.0f32; n * w.m];
-    if out.is_empty() {
-        return out;
-    }
-    let threads = if n * w.d * w.m < SPLIT_MIN_MACS {
-        1
-    } else {
-        rayon::current_num_threads().max(1)
-    };
-    let panels = w.m.div_ceil(PANEL);
-    use rayon::prelude::*;
-    let run = |rows: Range<usize>, panels: Range<usize>, out: Vec<&mut [f32]>| {
-        dispatch(
-            MatmulRows {
-                x: &x[rows.start * w.d..rows.end * w.d],
-                w,
-                panels,
-                out,
-            },
-            width,
-        );
-    };
-    match Split::of(n, panels, threads) {
-        Split::Rows => {
-            let chunk = n.div_ceil(threads).div_ceil(MATMUL_ROWS).max(1) * MATMUL_ROWS;
-            out.par_chunks_mut(chunk * w.m)
-                .enumerate()
-                .for_each(|(t, out)| {
-                    let first = t * chunk;
-                    let rows = first..first + out.len() / w.m;
-                    run(rows, 0..panels, out.chunks_exact_mut(w.m).collect());
-                });
-        }
-        Split::Panels => {
-            let per = panels.div_ceil(threads);
-            let parts = panels.div_ceil(per);
-            // Each row cut at the panel ranges' column boundaries; part t takes the t-th piece
-            // of every row.
-            let mut pieces: Vec<Vec<&mut [f32]>> =
-                (0..parts).map(|_| Vec::with_capacity(n)).collect();
-            for row in out.chunks_exact_mut(w.m) {
-                let mut rest = row;
-                for (t, part) in pieces.iter_mut().enumerate() {
-                    let cols = ((t + 1) * per * PANEL).min(w.m) - t * per * PANEL;
-                    let (piece, tail) = rest.split_at_mut(cols);
-                    part.push(piece);
-                    rest = tail;
-                }
-            }
-            pieces.into_par_iter().enumerate().for_each(|(t, out)| {
-                run(0..n, t * per..((t + 1) * per).min(panels), out);
-            });
-        }
-    }
-    out
-}
-
-/// Rows of a matmul against a range of the weight's column panels: `out[i]` is row `i`'s
-/// columns of those panels.
+/// Rows of a matmul against every column panel of the weight: `out[i]` is row `i` of the
+/// product.
 struct MatmulRows<'a> {
     x: &'a [f32],
     w: &'a PackedWeight,
-    panels: Range<usize>,
     out: Vec<&'a mut [f32]>,
 }
 
@@ -888,11 +807,10 @@ impl MatmulRows<'_> {
         let regs = PANEL / S::F32_LANES;
         let zero = simd.splat_f32s(0.0);
         let mut lanes = [0.0f32; PANEL];
-        let first = self.panels.start;
-        for p in self.panels.clone() {
+        for p in 0..m.div_ceil(PANEL) {
             let (panel, _) = S::as_simd_f32s(&self.w.data[p * d * PANEL..(p + 1) * d * PANEL]);
             let width = (m - p * PANEL).min(PANEL);
-            let at = (p - first) * PANEL;
+            let at = p * PANEL;
             let mut i = 0;
             while i < n {
                 let rows = (n - i).min(R);
@@ -1073,8 +991,7 @@ mod tests {
 
     #[test]
     fn matmul_is_the_k_ordered_sum_at_every_width() {
-        // The last three are split over the threads: by panels, by rows (3 panels), by panels
-        // with a short last part.
+        // Short last row blocks and short last panels.
         for (n, d, m) in [
             (13, 37, 70),
             (1, 5, 3),
@@ -1098,10 +1015,9 @@ mod tests {
                 })
                 .collect();
             for width in [Width::Widest, Width::Avx2, Width::Baseline] {
-                let got: Vec<u32> = matmul_on(&x, n, &packed, width)
-                    .iter()
-                    .map(|v| v.to_bits())
-                    .collect();
+                let mut out = vec![0.0f32; n * m];
+                matmul_on(&x, n, &packed, &mut out, width);
+                let got: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
                 assert_eq!(got, want, "{n}×{d}×{m} at {width:?}");
             }
         }
@@ -1120,16 +1036,6 @@ mod tests {
         assert_eq!(rows_per_task_among(301, 770_000, 1), 301);
         // No rows: a chunk size of 1 (a parallel region over nothing).
         assert_eq!(rows_per_task_among(0, 770_000, 2), 1);
-    }
-
-    #[test]
-    fn a_matmul_is_split_where_the_busiest_thread_does_least() {
-        // 76 rows (10 blocks) × 22 panels: 5 × 22 by rows against 11 × 10 by panels.
-        assert_eq!(Split::of(76, 22, 2), Split::Panels);
-        // 3 panels do not share evenly: 19 × 3 by rows against 2 × 38 by panels.
-        assert_eq!(Split::of(301, 3, 2), Split::Rows);
-        // One thread: the same work either way.
-        assert_eq!(Split::of(301, 3, 1), Split::Panels);
     }
 
     /// Split by row blocks, with the head-averaged sums: the same output and kept rows, to the
