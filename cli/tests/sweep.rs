@@ -130,6 +130,33 @@ fn cells_agree_with_tvcache_run() {
 }
 
 #[test]
+fn without_paired_timing_the_figures_are_the_same_and_no_pairing_is_claimed() {
+    let dir = scratch("unpaired");
+    sweep(&dir, &["--no-paired-timing"]);
+    assert_eq!(deterministic(&dir), deterministic(baseline()));
+    // Every record says it was not timed beside the full-token model.
+    let cell: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cells/tvcache_0.5.json")).unwrap())
+            .unwrap();
+    let steps = cell["episodes"][0]["steps"].as_array().unwrap();
+    assert!(!steps.is_empty());
+    assert!(
+        steps.iter().all(|s| s["vanilla_ms"].is_null()),
+        "{}",
+        steps[0]
+    );
+    let paired: Value = serde_json::from_str(
+        &std::fs::read_to_string(baseline().join("cells/tvcache_0.5.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(paired["episodes"][0]["steps"][0]["vanilla_ms"].is_f64());
+    let timing = std::fs::read_to_string(dir.join("tables/main_timing.md")).unwrap();
+    assert!(timing.contains("--no-paired-timing"), "{timing}");
+    let timing = std::fs::read_to_string(baseline().join("tables/main_timing.md")).unwrap();
+    assert!(!timing.contains("--no-paired-timing"), "{timing}");
+}
+
+#[test]
 fn resume_after_a_kill_gives_the_same_results() {
     let dir = scratch("killed");
     let results = dir.join("results.jsonl");

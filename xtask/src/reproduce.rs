@@ -74,20 +74,23 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
     let _ = std::fs::remove_dir_all(&scratch.0);
     let out = scratch.0.to_string_lossy().into_owned();
     let started = Instant::now();
-    cargo(
-        root,
-        &tvcache(&[
-            "sweep",
-            "--episodes",
-            "fixtures/episodes",
-            "--model",
-            "fixtures/model",
-            "--cost-retentions",
-            COST_RETENTIONS,
-            "--out",
-            &out,
-        ]),
-    )?;
+    let mut sweep = vec![
+        "sweep",
+        "--episodes",
+        "fixtures/episodes",
+        "--model",
+        "fixtures/model",
+        "--cost-retentions",
+        COST_RETENTIONS,
+        "--out",
+        &out,
+    ];
+    // The check compares no timing, so it skips the paired Vanilla forward beside each query:
+    // half the forwards of the sweep.
+    if check {
+        sweep.push("--no-paired-timing");
+    }
+    cargo(root, &tvcache(&sweep))?;
     let wall = started.elapsed().as_secs_f64();
 
     let results_path = scratch.0.join("results.jsonl");

@@ -49,6 +49,11 @@ pub struct SweepArgs {
     /// Run only shard I of N (1-based): the cells whose grid index is I − 1 modulo N.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<String>,
+    /// Do not run the full-token model beside each query to time the method against it: about
+    /// half the forwards, and timing tables without the paired "× vs vanilla" columns. Every
+    /// deterministic table is the same (what `cargo xtask reproduce --check` compares).
+    #[arg(long)]
+    pub no_paired_timing: bool,
 }
 
 /// `I/N` with `1 ≤ I ≤ N`, as `(I − 1, N)`.
@@ -121,7 +126,8 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         .filter(|(i, _)| shard.is_none_or(|(k, n)| i % n == k))
         .map(|(_, &c)| c)
         .collect();
-    let session = Session::open(&args.replay)?;
+    let mut session = Session::open(&args.replay)?;
+    session.paired_timing = !args.no_paired_timing;
     // Every cell's router and the query period are validated before anything is written.
     for cell in &mine {
         session.replayer(cell.method, cell.retention)?;

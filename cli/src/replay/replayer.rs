@@ -27,6 +27,11 @@ pub struct Replayer {
     reference: PolicySession,
     rule: MatchRule,
     query_every: usize,
+    /// Whether the full-token model runs beside the method at every query to time it (the
+    /// paired Vanilla latency). Off, it runs only where its actions are needed (no
+    /// [`Replayer::reference`] chunks for a method other than Vanilla) and the records carry no
+    /// paired latency: for runs that check the deterministic figures only. On by default.
+    pub paired_timing: bool,
 }
 
 impl Replayer {
@@ -58,6 +63,7 @@ impl Replayer {
             reference,
             rule,
             query_every,
+            paired_timing: true,
         })
     }
 
@@ -108,21 +114,28 @@ impl Replayer {
             // (unless the reference holds them), its latency is this query's paired Vanilla
             // timing (the same work at the same moment of a shared machine). The two take turns
             // at going first, so neither gains from the other having warmed the caches.
-            let (out, full) = if q % 2 == 0 {
+            let beside = self.paired_timing || (reference.is_none() && !vanilla);
+            let (out, full) = if !beside {
+                (self.session.step(&obs)?, None)
+            } else if q % 2 == 0 {
                 let out = self.session.step(&obs)?;
-                (out, self.reference.step(&obs)?)
+                (out, Some(self.reference.step(&obs)?))
             } else {
                 let full = self.reference.step(&obs)?;
-                (self.session.step(&obs)?, full)
+                (self.session.step(&obs)?, Some(full))
             };
-            let full_actions = match reference {
+            let full_actions = match (reference, &full) {
                 _ if vanilla => out.actions.clone(),
-                Some(chunks) => chunks[q].clone(),
-                None => full.actions.clone(),
+                (Some(chunks), _) => chunks[q].clone(),
+                (None, Some(full)) => full.actions.clone(),
+                (None, None) => unreachable!("the full-token model ran: no reference chunks"),
             };
             let executed = self.query_every.min(ep.len() - t);
             let mut rec = StepRecord::new(t, executed, &out);
-            rec.vanilla_ms = Some(end_to_end_ms(&full));
+            rec.vanilla_ms = full
+                .as_ref()
+                .filter(|_| self.paired_timing)
+                .map(end_to_end_ms);
             let executed_rows = out
                 .actions
                 .iter()

@@ -67,6 +67,9 @@ pub struct Session {
     tasks: Vec<(String, Vec<usize>)>,
     /// Per episode, the expert action ranges of its task.
     ranges: Vec<Vec<f64>>,
+    /// Whether the full-token model runs beside the method at every query for the paired
+    /// Vanilla timing ([`Replayer::paired_timing`]); on unless a sweep turns it off.
+    pub paired_timing: bool,
 }
 
 impl Session {
@@ -128,6 +131,7 @@ impl Session {
             config,
             tasks,
             ranges,
+            paired_timing: true,
         })
     }
 
@@ -143,13 +147,15 @@ impl Session {
 
     /// A replayer for `method` at `retention` on this model.
     pub fn replayer(&self, method: Method, retention: Retention) -> Result<Replayer> {
-        Replayer::new(
+        let mut replayer = Replayer::new(
             &self.model,
             method,
             retention,
             self.rule.clone(),
             self.config.query_every,
-        )
+        )?;
+        replayer.paired_timing = self.paired_timing;
+        Ok(replayer)
     }
 
     /// Replays every episode through `method` at `retention`. With `reference` (one

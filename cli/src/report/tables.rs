@@ -439,6 +439,12 @@ fn main_timing(entries: &[&Entry]) -> Table {
         "Measured on one machine, one run: not checked by `cargo xtask reproduce --check`."
             .to_owned(),
     ];
+    let unpaired = entries
+        .iter()
+        .any(|e| !e.result.summary.timing.vanilla_ms.is_finite());
+    if unpaired {
+        notes.push("Some rows hold no paired timing (a sweep run with --no-paired-timing): their × columns divide the Vanilla row's latency, measured at another moment, not beside them.".to_owned());
+    }
     notes.extend(config_note(entries));
     Table {
         name: "main_timing",

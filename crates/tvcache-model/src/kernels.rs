@@ -249,6 +249,7 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
             scale,
             keep: keep.clone(),
             probs,
+            accumulate: false,
         };
         dispatch(head, width)
     };
@@ -343,7 +344,15 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
         let kept_rows =
             keep.start.max(rows.start)..keep.end.min(rows.end).max(keep.start.max(rows.start));
         let mut out = vec![0.0f32; len * heads * hd];
-        let mut local = vec![0.0f32; len * n_k];
+        // Without kept rows each head adds its probabilities to the sum inside the kernel
+        // (the first copies them): the same additions in the same head order. With kept rows
+        // each head's are needed on their own, so they go through `local`.
+        let fused = kept_rows.is_empty();
+        let mut local = if fused {
+            Vec::new()
+        } else {
+            vec![0.0f32; len * n_k]
+        };
         let mut sum = vec![0.0f32; len * n_k];
         let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
         // Past its last visible key a row's probabilities are zero in every head (a masked
@@ -369,11 +378,15 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
                 hd,
                 scale,
                 keep: 0..len,
-                probs: &mut local,
+                probs: if fused { &mut sum } else { &mut local },
+                accumulate: fused && h > 0,
             };
             let o = dispatch(head, width);
             for r in 0..len {
                 out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
+            }
+            if fused {
+                continue;
             }
             for r in kept_rows.clone() {
                 kept.extend_from_slice(&local[(r - rows.start) * n_k..][..n_k]);
@@ -527,6 +540,9 @@ struct Head<'a> {
     keep: Range<usize>,
     /// `[keep.len(), n_k]`: the kept rows' probabilities go here.
     probs: &'a mut [f32],
+    /// Add the kept rows' probabilities to what `probs` holds instead of overwriting it (the
+    /// head sums of [`attention_with_entropy`]).
+    accumulate: bool,
 }
 
 impl WithSimd for Head<'_> {
@@ -553,7 +569,14 @@ impl WithSimd for Head<'_> {
             for r in 0..rows {
                 if self.keep.contains(&(i + r)) {
                     let at = (i + r - self.keep.start) * n_k;
-                    self.probs[at..at + n_k].copy_from_slice(&scores[r * n_kp..r * n_kp + n_k]);
+                    let (kept, row) = (&mut self.probs[at..at + n_k], &scores[r * n_kp..][..n_k]);
+                    if self.accumulate {
+                        for (k, &p) in kept.iter_mut().zip(row) {
+                            *k += p;
+                        }
+                    } else {
+                        kept.copy_from_slice(row);
+                    }
                 }
             }
             i += rows;
@@ -628,15 +651,14 @@ impl Head<'_> {
                 lane_regs.copy_from_slice(&sums[..regs]);
             }
         }
-        let mut sums = [0.0f32; ROWS * MAX_HEAD_DIM];
-        let sums = &mut sums[..outputs];
+        // Output `o = r·hd + d` of the block is `out[first·hd + o]`: the block's rows are
+        // contiguous, so the partial sums are added there directly.
+        let sums = &mut out[first * hd..first * hd + outputs];
+        sums.fill(0.0);
         for l in 0..LANES {
             for (o, s) in sums.iter_mut().enumerate() {
                 *s += lanes[o * LANES + l];
             }
-        }
-        for r in 0..R {
-            out[(first + r) * hd..][..hd].copy_from_slice(&sums[r * hd..(r + 1) * hd]);
         }
     }
 }
