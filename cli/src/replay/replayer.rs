@@ -29,8 +29,9 @@ pub struct Replayer {
     query_every: usize,
     /// Whether the full-token model runs beside the method at every query to time it (the
     /// paired Vanilla latency). Off, it runs only where its actions are needed (no
-    /// [`Replayer::reference`] chunks for a method other than Vanilla) and the records carry no
-    /// paired latency: for runs that check the deterministic figures only. On by default.
+    /// [`Replayer::reference`] chunks for a method other than Vanilla), and a record carries a
+    /// paired latency only where it ran: for runs that check the deterministic figures only.
+    /// On by default.
     pub paired_timing: bool,
 }
 
@@ -113,7 +114,8 @@ impl Replayer {
             // The full-token model on the same query beside the method: besides its actions
             // (unless the reference holds them), its latency is this query's paired Vanilla
             // timing (the same work at the same moment of a shared machine). The two take turns
-            // at going first, so neither gains from the other having warmed the caches.
+            // at going first, so neither gains from the other having warmed the caches. Without
+            // paired timing it runs only where its actions are needed.
             let beside = self.paired_timing || (reference.is_none() && !vanilla);
             let (out, full) = if !beside {
                 (self.session.step(&obs)?, None)
@@ -128,14 +130,11 @@ impl Replayer {
                 _ if vanilla => out.actions.clone(),
                 (Some(chunks), _) => chunks[q].clone(),
                 (None, Some(full)) => full.actions.clone(),
-                (None, None) => unreachable!("the full-token model ran: no reference chunks"),
+                (None, None) => unreachable!("`beside` runs the full-token model without chunks"),
             };
             let executed = self.query_every.min(ep.len() - t);
             let mut rec = StepRecord::new(t, executed, &out);
-            rec.vanilla_ms = full
-                .as_ref()
-                .filter(|_| self.paired_timing)
-                .map(end_to_end_ms);
+            rec.vanilla_ms = full.as_ref().map(end_to_end_ms);
             let executed_rows = out
                 .actions
                 .iter()
