@@ -20,7 +20,9 @@ use std::sync::Arc;
 use pulp::{Simd, WithSimd};
 use tvcache_types::entropy::LANES;
 
-use crate::kernels::{self, AttentionInput, Width, additive_mask, lane_sum, on_pool, padded_keys};
+use crate::kernels::{
+    self, AttentionInput, Keys, Width, additive_mask, lane_sum, on_pool, padded_keys,
+};
 
 /// One training attention call on the host, kept by autodiff for the backward.
 #[derive(Debug, Clone)]
@@ -146,7 +148,7 @@ impl HostAttention {
 
     /// `softmax(q·kᵀ/√hd + mask)·v`, heads concatenated: `[B, n, N_H·hd]` ([`kernels::attention`]).
     pub(crate) fn forward(&self) -> Vec<f32> {
-        kernels::attention(&AttentionInput {
+        kernels::attention_visible(&AttentionInput {
             q: &self.q,
             kt: &self.kt,
             vt: &self.vt,
@@ -159,16 +161,15 @@ impl HostAttention {
             hd: self.hd,
             keep: None,
         })
-        .out
     }
 
     /// The gradients of the queries, keys and values from that of the output, `grad`
     /// `[B, n, N_H·hd]`.
     pub(crate) fn backward(&self, grad: &[f32]) -> AttentionGrads {
-        self.backward_on(grad, Width::Widest)
+        self.backward_on(grad, Width::Widest, Keys::Visible)
     }
 
-    fn backward_on(&self, grad: &[f32], width: Width) -> AttentionGrads {
+    fn backward_on(&self, grad: &[f32], width: Width, keys: Keys) -> AttentionGrads {
         let (batch, heads, kv_heads, n, hd) =
             (self.batch, self.heads, self.kv_heads, self.n, self.hd);
         assert_eq!(grad.len(), batch * n * heads * hd, "output gradient");
@@ -176,6 +177,12 @@ impl HostAttention {
         let n_p = padded_keys(n);
         let block = hd * n_p;
         let mask = additive_mask(&self.mask, n, n);
+        let visible: Option<Vec<usize>> = (keys == Keys::Visible).then(|| {
+            self.mask
+                .chunks_exact(n)
+                .map(kernels::visible_keys)
+                .collect()
+        });
         let scale = 1.0 / (hd as f32).sqrt();
         let tasks = on_pool(batch * kv_heads, |task| {
             let b = task / kv_heads;
@@ -185,6 +192,7 @@ impl HostAttention {
                 kt: &self.kt[at..at + block],
                 vt: &self.vt[at..at + block],
                 mask: &mask,
+                visible: visible.as_deref(),
                 n,
                 n_p,
                 hd,
@@ -207,6 +215,8 @@ impl HostAttention {
             dv: vec![0.0f32; batch * kv_heads * n * hd],
         };
         let rope = &self.rope;
+        // One key's gradient gathered from the `[hd, n_p]` columns.
+        let mut dk = vec![0.0f32; hd];
         for (task, (dq, dkt, dvt)) in tasks.into_iter().enumerate() {
             let (b, g) = (task / kv_heads, task % kv_heads);
             for i in 0..n {
@@ -217,12 +227,11 @@ impl HostAttention {
                     unrotate(src, cos, sin, &mut out.dq[dst..dst + hd]);
                 }
                 // [hd, n_p] columns → row i.
-                let mut dk = [0.0f32; kernels::MAX_HEAD_DIM];
-                for d in 0..hd {
-                    dk[d] = dkt[d * n_p + i];
+                for (d, k) in dk.iter_mut().enumerate() {
+                    *k = dkt[d * n_p + i];
                 }
                 let dst = ((b * n + i) * kv_heads + g) * hd;
-                unrotate(&dk[..hd], cos, sin, &mut out.dk[dst..dst + hd]);
+                unrotate(&dk, cos, sin, &mut out.dk[dst..dst + hd]);
                 for d in 0..hd {
                     out.dv[dst + d] = dvt[d * n_p + i];
                 }
@@ -243,6 +252,9 @@ struct Pair<'a> {
     vt: &'a [f32],
     /// `[n, n_p]`, additive.
     mask: &'a [f32],
+    /// `[n]`: per row, one past the last key it may see, to skip the keys past a block's last
+    /// visible one ([`Keys::Visible`]); `None` reads every key.
+    visible: Option<&'a [usize]>,
     n: usize,
     n_p: usize,
     hd: usize,
@@ -330,6 +342,12 @@ impl HeadGrad<'_, '_> {
         let (n_p, hd, scale) = (pair.n_p, pair.hd, pair.scale);
         let w = S::F32_LANES;
         let row_regs = n_p / w;
+        // Past the block's last visible key the probabilities, and so ∂L/∂S, are exactly 0:
+        // those keys would add 0 to every sum and gradient, and are skipped.
+        let seen = pair
+            .visible
+            .map_or(n_p, |v| kernels::block_keys(&v[first..first + R], n_p));
+        let seen_regs = seen / w;
         let (kt, _) = S::as_simd_f32s(pair.kt);
         let (vt, _) = S::as_simd_f32s(pair.vt);
         let q: [&[f32]; R] = std::array::from_fn(|r| &self.q[(first + r) * hd..][..hd]);
@@ -339,7 +357,7 @@ impl HeadGrad<'_, '_> {
         let zero = simd.splat_f32s(0.0);
         // Scores (as the forward kernel sums them) and ∂L/∂P = G·Vᵀ, a register of keys at a
         // time, both chains of FMAs over the head dimension in order.
-        for jc in 0..row_regs {
+        for jc in 0..seen_regs {
             let mut s = [zero; R];
             let mut dp = [zero; R];
             for d in 0..hd {
@@ -359,9 +377,9 @@ impl HeadGrad<'_, '_> {
         }
         for r in 0..R {
             let row = first + r;
-            let p = &mut p[r * n_p..(r + 1) * n_p];
-            kernels::softmax(p, &pair.mask[row * n_p..(row + 1) * n_p], scale);
-            let ds = &mut ds[r * n_p..(r + 1) * n_p];
+            let p = &mut p[r * n_p..][..seen];
+            kernels::softmax(p, &pair.mask[row * n_p..][..seen], scale);
+            let ds = &mut ds[r * n_p..][..seen];
             // rowsum(P ⊙ ∂L/∂P), then ∂L/∂S in place of ∂L/∂P.
             let mut acc = [0.0f32; LANES];
             for (pc, dc) in p.chunks_exact(LANES).zip(ds.chunks_exact(LANES)) {
@@ -377,20 +395,13 @@ impl HeadGrad<'_, '_> {
         // ∂L/∂Q = ∂L/∂S·K/√hd in LANES partial sums (key j into sum j mod LANES); the key and
         // value gradients take the block's rows in order, each an FMA.
         let regs = LANES / w;
-        let qs: [[f32; kernels::MAX_HEAD_DIM]; R] = std::array::from_fn(|r| {
-            let mut row = [0.0f32; kernels::MAX_HEAD_DIM];
-            for d in 0..hd {
-                row[d] = q[r][d] * scale;
-            }
-            row
-        });
         let (dkt, _) = S::as_mut_simd_f32s(self.dkt);
         let (dvt, _) = S::as_mut_simd_f32s(self.dvt);
         for d in 0..hd {
-            let qd: [S::f32s; R] = std::array::from_fn(|r| simd.splat_f32s(qs[r][d]));
+            let qd: [S::f32s; R] = std::array::from_fn(|r| simd.splat_f32s(q[r][d] * scale));
             let gd: [S::f32s; R] = std::array::from_fn(|r| simd.splat_f32s(g[r][d]));
             let mut acc = [[zero; LANES]; R];
-            for jc in (0..row_regs).step_by(regs) {
+            for jc in (0..seen_regs).step_by(regs) {
                 for k in 0..regs {
                     let at = d * row_regs + jc + k;
                     let key = kt[at];
@@ -493,13 +504,35 @@ mod tests {
     fn every_width_gives_the_same_gradient_bits() {
         let attention = input(2, 4, 2, 37, 12);
         let grad = Init::new(12).normals(2 * 37 * 4 * 12, 1.0);
-        let base = attention.backward_on(&grad, Width::Baseline);
+        let base = attention.backward_on(&grad, Width::Baseline, Keys::Visible);
         for width in [Width::Widest, Width::Avx2] {
-            let got = attention.backward_on(&grad, width);
+            let got = attention.backward_on(&grad, width, Keys::Visible);
             for (name, a, b) in [
                 ("dq", &got.dq, &base.dq),
                 ("dk", &got.dk, &base.dk),
                 ("dv", &got.dv, &base.dv),
+            ] {
+                let same = a
+                    .iter()
+                    .zip(b.iter())
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(same, "{name} at {width:?}");
+            }
+        }
+    }
+
+    /// Skipping the keys past a block's last visible one changes no bit of the gradient.
+    #[test]
+    fn skipping_hidden_keys_changes_no_gradient_bit() {
+        let attention = input(2, 4, 2, 70, 8);
+        let grad = Init::new(13).normals(2 * 70 * 4 * 8, 1.0);
+        for width in [Width::Widest, Width::Avx2, Width::Baseline] {
+            let every = attention.backward_on(&grad, width, Keys::All);
+            let visible = attention.backward_on(&grad, width, Keys::Visible);
+            for (name, a, b) in [
+                ("dq", &every.dq, &visible.dq),
+                ("dk", &every.dk, &visible.dk),
+                ("dv", &every.dv, &visible.dv),
             ] {
                 let same = a
                     .iter()

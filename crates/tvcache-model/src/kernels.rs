@@ -131,15 +131,33 @@ const KEY_PAD: usize = 32;
 /// `(batch, head)` pairs spread over the thread pool.
 pub fn attention(input: &AttentionInput<'_>) -> AttentionOutput {
     let mut probs = Vec::new();
-    let out = attention_on(input, &mut probs, Width::Widest);
+    let out = attention_on(input, &mut probs, Width::Widest, Keys::All);
     AttentionOutput { out, probs }
+}
+
+/// [`attention`]'s output for training: the same bits, but each block of query rows reads the
+/// keys only up to the last one any of its rows may see ([`Keys::Visible`]).
+pub(crate) fn attention_visible(input: &AttentionInput<'_>) -> Vec<f32> {
+    attention_on(input, &mut Vec::new(), Width::Widest, Keys::Visible)
+}
+
+/// Which keys the kernels compute a query row's scores against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Keys {
+    /// Every key, hidden or not: the work the exact FLOP count charges (`crate::flops`), which
+    /// inference runs.
+    All,
+    /// A block's keys only up to the last one any of its rows may see ([`block_keys`]), as
+    /// training runs. Past it a row's probabilities are exactly 0 (a masked score's
+    /// exponential is 0) and adding `0·v` changes no sum, so the bits are those of [`Keys::All`].
+    Visible,
 }
 
 /// [`attention`] writing the kept rows' probabilities into `probs` (resized to
 /// `B·N_H·keep.len()·n_k`; a buffer kept across calls is not cleared, only overwritten), and
 /// returning the output `[B, n_q, N_H·hd]`.
 pub fn attention_into(input: &AttentionInput<'_>, probs: &mut Vec<f32>) -> Vec<f32> {
-    attention_on(input, probs, Width::Widest)
+    attention_on(input, probs, Width::Widest, Keys::All)
 }
 
 /// Which vector unit the kernels are compiled for.
@@ -171,13 +189,16 @@ struct Prepared {
     n_kp: usize,
     /// [`additive_mask`].
     mask: Vec<f32>,
+    /// Per query row, one past the last key it may see ([`visible_keys`]), for
+    /// [`Keys::Visible`]; empty for [`Keys::All`].
+    visible: Vec<usize>,
     /// Values of one key/value head's transposed keys: `hd · n_kp`.
     block: usize,
     /// `1/√hd`.
     scale: f32,
 }
 
-fn prepare(input: &AttentionInput<'_>) -> Prepared {
+fn prepare(input: &AttentionInput<'_>, keys: Keys) -> Prepared {
     let &AttentionInput {
         batch,
         heads,
@@ -210,6 +231,10 @@ fn prepare(input: &AttentionInput<'_>) -> Prepared {
         group: heads / kv_heads,
         n_kp,
         mask: additive_mask(input.mask, n_q, n_k),
+        visible: match keys {
+            Keys::All => Vec::new(),
+            Keys::Visible => input.mask.chunks_exact(n_k).map(visible_keys).collect(),
+        },
         block,
         scale: 1.0 / (hd as f32).sqrt(),
     }
@@ -225,8 +250,13 @@ fn size_kept(probs: &mut Vec<f32>, needed: usize) {
     }
 }
 
-fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> Vec<f32> {
-    let p = prepare(input);
+fn attention_on(
+    input: &AttentionInput<'_>,
+    probs: &mut Vec<f32>,
+    width: Width,
+    keys: Keys,
+) -> Vec<f32> {
+    let p = prepare(input, keys);
     let (batch, heads, kv_heads, n_q, n_k, hd) = (p.batch, p.heads, p.kv_heads, p.n_q, p.n_k, p.hd);
     let (keep, group, n_kp, block, scale) = (p.keep, p.group, p.n_kp, p.block, p.scale);
     let mask = p.mask;
@@ -242,6 +272,7 @@ fn attention_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) 
             kt,
             vt,
             mask: &mask,
+            visible: (keys == Keys::Visible).then_some(&p.visible[..]),
             n_q,
             n_k,
             n_kp,
@@ -320,7 +351,7 @@ pub fn attention_with_entropy(
 }
 
 fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> EntropyAttention {
-    let p = prepare(input);
+    let p = prepare(input, Keys::All);
     let (batch, heads, kv_heads, n_q, n_k, hd) = (p.batch, p.heads, p.kv_heads, p.n_q, p.n_k, p.hd);
     let (keep, group, n_kp, block, scale) = (p.keep, p.group, p.n_kp, p.block, p.scale);
     let mask = p.mask;
@@ -372,6 +403,7 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
                 kt: &input.kt[kv..kv + block],
                 vt: &input.vt[kv..kv + block],
                 mask: &mask[rows.start * n_kp..rows.end * n_kp],
+                visible: None,
                 n_q: len,
                 n_k,
                 n_kp,
@@ -461,7 +493,7 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
 /// One past the last key a query row may see (`mask` is its row of [`AttentionInput::mask`],
 /// `true` where hidden); 0 for a row that sees none. Whole blocks of hidden keys at the end are
 /// compared at once.
-fn visible_keys(mask: &[bool]) -> usize {
+pub(crate) fn visible_keys(mask: &[bool]) -> usize {
     const BLOCK: usize = 16;
     let mut end = mask.len();
     while end >= BLOCK && mask[end - BLOCK..end] == [true; BLOCK] {
@@ -532,6 +564,9 @@ struct Head<'a> {
     vt: &'a [f32],
     /// `[n_q, n_kp]`, additive.
     mask: &'a [f32],
+    /// `[n_q]`: per row, one past the last key it may see, to skip the keys past a block's
+    /// last visible one ([`Keys::Visible`]); `None` reads every key.
+    visible: Option<&'a [usize]>,
     n_q: usize,
     n_k: usize,
     n_kp: usize,
@@ -602,11 +637,17 @@ impl Head<'_> {
         let (kt, _) = S::as_simd_f32s(self.kt);
         let (vt, _) = S::as_simd_f32s(self.vt);
         let row_regs = n_kp / w;
+        // Keys past the block's last visible one get probability exactly 0 (a masked score's
+        // exponential is 0), and adding 0·v leaves every sum as it was: training skips them.
+        let seen = self
+            .visible
+            .map_or(n_kp, |v| block_keys(&v[first..first + R], n_kp));
+        let seen_regs = seen / w;
         let q: [&[f32]; R] = std::array::from_fn(|r| &self.q[(first + r) * hd..][..hd]);
         let zero = simd.splat_f32s(0.0);
         // Scores, two registers of keys at a time: the R × 2 sums stay in registers over the
         // head dimension, each a chain of FMAs in the order of d.
-        for jc in (0..row_regs).step_by(2) {
+        for jc in (0..seen_regs).step_by(2) {
             let mut acc = [[zero; 2]; R];
             for d in 0..hd {
                 let k0 = kt[d * row_regs + jc];
@@ -624,8 +665,10 @@ impl Head<'_> {
             }
         }
         for r in 0..R {
-            let mask = &self.mask[(first + r) * n_kp..(first + r + 1) * n_kp];
-            softmax(&mut scores[r * n_kp..(r + 1) * n_kp], mask, self.scale);
+            let mask = &self.mask[(first + r) * n_kp..][..seen];
+            let row = &mut scores[r * n_kp..(r + 1) * n_kp];
+            softmax(&mut row[..seen], mask, self.scale);
+            row[seen..].fill(0.0);
         }
         // Values: out[r][d] = Σ_j p[r][j]·v[j][d] in LANES partial sums (key j into sum
         // j mod LANES), `LANES / w` registers per sum set; partial sum `l` of output
@@ -636,7 +679,7 @@ impl Head<'_> {
         let outputs = R * hd;
         for d in 0..hd {
             let mut acc = [[zero; LANES]; R];
-            for jc in (0..row_regs).step_by(regs) {
+            for jc in (0..seen_regs).step_by(regs) {
                 for r in 0..R {
                     let (p, _) = S::as_simd_f32s(&scores[r * n_kp..(r + 1) * n_kp]);
                     for k in 0..regs {
@@ -661,6 +704,15 @@ impl Head<'_> {
             }
         }
     }
+}
+
+/// The keys a block of query rows reads: one past the last any of them may see (`visible`),
+/// rounded up to whole [`KEY_PAD`] blocks, at most `n_kp`. Every loop over keys steps by at most
+/// `KEY_PAD` keys, so it ends there exactly.
+#[inline(always)]
+pub(crate) fn block_keys(visible: &[usize], n_kp: usize) -> usize {
+    let last = visible.iter().copied().max().unwrap_or(0);
+    (last.div_ceil(KEY_PAD) * KEY_PAD).min(n_kp)
 }
 
 /// One row's scores → probabilities, in place: `s·scale + m` (the additive mask), `e^(s − max)`,
@@ -868,6 +920,41 @@ mod tests {
     use tvcache_types::entropy::sum_x_ln_x;
 
     #[test]
+    fn skipping_the_keys_no_row_of_a_block_sees_changes_no_bit() {
+        // Causal over the last n_q keys with a prefix of 40, plus every ninth key hidden; rows
+        // that see nothing at the start.
+        let (heads, kv_heads, n_q, n_k, hd) = (4, 2, 70, 110, 8);
+        let q = values(2 * heads * n_q * hd, 14);
+        let k = values(2 * kv_heads * n_k * hd, 15);
+        let v = values(2 * kv_heads * n_k * hd, 16);
+        let mask: Vec<bool> = (0..n_q * n_k)
+            .map(|x| {
+                let (i, j) = (x / n_k, x % n_k);
+                i < 3 || j > i + 40 || j % 9 == 4
+            })
+            .collect();
+        let input = AttentionInput {
+            q: &q,
+            kt: &transpose_keys(&k, 2 * kv_heads, n_k, hd),
+            vt: &transpose_keys(&v, 2 * kv_heads, n_k, hd),
+            mask: &mask,
+            batch: 2,
+            heads,
+            kv_heads,
+            n_q,
+            n_k,
+            hd,
+            keep: None,
+        };
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        for width in [Width::Widest, Width::Avx2, Width::Baseline] {
+            let every = attention_on(&input, &mut Vec::new(), width, Keys::All);
+            let visible = attention_on(&input, &mut Vec::new(), width, Keys::Visible);
+            assert_eq!(bits(&every), bits(&visible), "{width:?}");
+        }
+    }
+
+    #[test]
     fn exp_matches_libm() {
         let mut x = -87.0f32;
         while x < 88.0 {
@@ -995,10 +1082,10 @@ mod tests {
         };
         let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         let mut base_probs = Vec::new();
-        let base_out = attention_on(&input, &mut base_probs, Width::Baseline);
+        let base_out = attention_on(&input, &mut base_probs, Width::Baseline, Keys::All);
         for width in [Width::Widest, Width::Avx2] {
             let mut probs = vec![1.0; 3];
-            let out = attention_on(&input, &mut probs, width);
+            let out = attention_on(&input, &mut probs, width, Keys::All);
             assert_eq!(bits(&out), bits(&base_out), "{width:?}");
             assert_eq!(bits(&probs), bits(&base_probs), "{width:?}");
         }
@@ -1095,7 +1182,7 @@ mod tests {
         };
         let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         let mut all = Vec::new();
-        let out = attention_on(&input(Some(0..n_q)), &mut all, Width::Baseline);
+        let out = attention_on(&input(Some(0..n_q)), &mut all, Width::Baseline, Keys::All);
         let mut want = Vec::new();
         for b in 0..batch {
             for i in 0..n_q {
@@ -1114,7 +1201,12 @@ mod tests {
         }
         let keep = 20..45;
         let mut kept_want = Vec::new();
-        attention_on(&input(Some(keep.clone())), &mut kept_want, Width::Baseline);
+        attention_on(
+            &input(Some(keep.clone())),
+            &mut kept_want,
+            Width::Baseline,
+            Keys::All,
+        );
         for width in [Width::Widest, Width::Avx2, Width::Baseline] {
             let mut kept = vec![7.0; 5];
             let got = entropy_on(&input(Some(keep.clone())), &mut kept, width);
