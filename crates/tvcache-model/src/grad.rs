@@ -13,7 +13,9 @@
 //! Deterministic at every vector width and thread count, as the forward kernels are: a task owns
 //! one `(batch, key/value head)` pair and adds its rows into the key and value gradients in row
 //! order, each a fused multiply-add; the sums over keys run in [`LANES`] partial sums added in
-//! lane order.
+//! lane order. Forward and backward read a block's keys only up to the last one any of its rows
+//! may see ([`Keys::Visible`]): past it every probability, and so `∂L/∂S`, is exactly 0, and
+//! skipping it changes no bit.
 
 use std::sync::Arc;
 
@@ -146,7 +148,8 @@ impl HostAttention {
         ]
     }
 
-    /// `softmax(q·kᵀ/√hd + mask)·v`, heads concatenated: `[B, n, N_H·hd]` ([`kernels::attention`]).
+    /// `softmax(q·kᵀ/√hd + mask)·v`, heads concatenated: `[B, n, N_H·hd]`
+    /// ([`kernels::attention_visible`]: the bits of [`kernels::attention`]).
     pub(crate) fn forward(&self) -> Vec<f32> {
         kernels::attention_visible(&AttentionInput {
             q: &self.q,
