@@ -510,17 +510,20 @@ mod tests {
         let base = attention.backward_on(&grad, Width::Baseline, Keys::Visible);
         for width in [Width::Widest, Width::Avx2] {
             let got = attention.backward_on(&grad, width, Keys::Visible);
-            for (name, a, b) in [
-                ("dq", &got.dq, &base.dq),
-                ("dk", &got.dk, &base.dk),
-                ("dv", &got.dv, &base.dv),
-            ] {
-                let same = a
-                    .iter()
-                    .zip(b.iter())
-                    .all(|(x, y)| x.to_bits() == y.to_bits());
-                assert!(same, "{name} at {width:?}");
-            }
+            assert_same_bits(&got, &base, &format!("{width:?}"));
+        }
+    }
+
+    /// Every gradient of `got` has the bits of `want`'s.
+    fn assert_same_bits(got: &AttentionGrads, want: &AttentionGrads, what: &str) {
+        for (name, a, b) in [
+            ("dq", &got.dq, &want.dq),
+            ("dk", &got.dk, &want.dk),
+            ("dv", &got.dv, &want.dv),
+        ] {
+            assert_eq!(a.len(), b.len(), "{name} at {what}");
+            let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same, "{name} at {what}");
         }
     }
 
@@ -532,17 +535,7 @@ mod tests {
         for width in [Width::Widest, Width::Avx2, Width::Baseline] {
             let every = attention.backward_on(&grad, width, Keys::All);
             let visible = attention.backward_on(&grad, width, Keys::Visible);
-            for (name, a, b) in [
-                ("dq", &every.dq, &visible.dq),
-                ("dk", &every.dk, &visible.dk),
-                ("dv", &every.dv, &visible.dv),
-            ] {
-                let same = a
-                    .iter()
-                    .zip(b.iter())
-                    .all(|(x, y)| x.to_bits() == y.to_bits());
-                assert!(same, "{name} at {width:?}");
-            }
+            assert_same_bits(&visible, &every, &format!("{width:?}"));
         }
     }
 
