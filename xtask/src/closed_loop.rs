@@ -49,6 +49,14 @@ pub struct ClosedLoopArgs {
     pub work: PathBuf,
     /// Only write the tables from what the work directory holds.
     pub report_only: bool,
+    /// The policy, relative to the repository root (default `fixtures/model`).
+    pub model: String,
+    /// Where the tables go (default `docs/results`).
+    pub out: PathBuf,
+    /// `tvcache sweep --methods` (default: the sweep's, every method).
+    pub methods: Option<String>,
+    /// `tvcache sweep --retentions` (default: the sweep's, 0.5, 0.25, 0.125).
+    pub retentions: Option<String>,
 }
 
 impl ClosedLoopArgs {
@@ -65,6 +73,10 @@ impl ClosedLoopArgs {
                 .unwrap_or_else(|_| "/root/eval-venv/bin/python".to_owned()),
             work: root.join("target").join("closed-loop"),
             report_only: false,
+            model: "fixtures/model".to_owned(),
+            out: root.join("docs").join("results"),
+            methods: None,
+            retentions: None,
         };
         let mut it = args.iter();
         while let Some(&flag) = it.next() {
@@ -90,6 +102,10 @@ impl ClosedLoopArgs {
                 "--max-env-steps" => a.max_env_steps = number()?,
                 "--python" => a.python = value.to_owned(),
                 "--work" => a.work = PathBuf::from(value),
+                "--model" => a.model = value.to_owned(),
+                "--out" => a.out = PathBuf::from(value),
+                "--methods" => a.methods = Some(value.to_owned()),
+                "--retentions" => a.retentions = Some(value.to_owned()),
                 "--shard" => {
                     let parsed = value
                         .split_once('/')
@@ -175,15 +191,15 @@ fn model_digest(model: &Path) -> Result<String> {
     Ok(format!("{h:016x}"))
 }
 
-/// Records the bundled policy's digest in `work/model.txt`, or refuses a work directory whose
-/// episodes were run with another policy (its cells would mix two policies' results).
-fn check_model(root: &Path, work: &Path, report_only: bool) -> Result<()> {
-    let digest = model_digest(&root.join("fixtures").join("model"))?;
+/// Records the policy's digest in `work/model.txt`, or refuses a work directory whose episodes
+/// were run with another policy (its cells would mix two policies' results).
+fn check_model(root: &Path, model: &str, work: &Path, report_only: bool) -> Result<()> {
+    let digest = model_digest(&root.join(model))?;
     let path = work.join("model.txt");
     match std::fs::read_to_string(&path) {
         Ok(saved) if saved.trim() == digest => Ok(()),
         Ok(saved) => bail!(
-            "{}: its episodes were run with another fixtures/model (digest {}, now {digest}); \
+            "{}: its episodes were run with another policy (digest {}, now {digest} for {model}); \
              pass another --work",
             path.display(),
             saved.trim()
@@ -201,7 +217,7 @@ fn check_model(root: &Path, work: &Path, report_only: bool) -> Result<()> {
 /// Runs the closed-loop sweep (unless `report_only`) and writes the tables.
 pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
     let bin = args.work.join("bin").join("tvcache");
-    check_model(root, &args.work, args.report_only)?;
+    check_model(root, &args.model, &args.work, args.report_only)?;
     if !args.report_only {
         check_python(&args.python)?;
         // One build, copied: the cells all run the same binary even if the tree is rebuilt
@@ -224,7 +240,7 @@ pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
             "--episodes".to_owned(),
             "fixtures/episodes".to_owned(),
             "--model".to_owned(),
-            "fixtures/model".to_owned(),
+            args.model.clone(),
             "--query-every".to_owned(),
             args.query_every.to_string(),
             "--out".to_owned(),
@@ -232,6 +248,12 @@ pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
         ];
         if let Some((i, n)) = args.shard {
             sweep.extend(["--shard".to_owned(), format!("{i}/{n}")]);
+        }
+        if let Some(m) = &args.methods {
+            sweep.extend(["--methods".to_owned(), m.clone()]);
+        }
+        if let Some(r) = &args.retentions {
+            sweep.extend(["--retentions".to_owned(), r.clone()]);
         }
         run(Command::new(&bin).args(&sweep).current_dir(root))?;
         let cells = read_cells(&open_loop.join("results.jsonl"))?;
@@ -261,7 +283,9 @@ pub fn closed_loop(root: &Path, args: &ClosedLoopArgs) -> Result<()> {
             run_cell(root, &bin, args, cell, &path)?;
         }
     }
-    report(&args.work, &root.join("docs").join("results"), args)
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    report(&args.work, &args.out, args)
 }
 
 /// Writes the tables into `out` from every shard's open-loop results and the cell files under
@@ -353,14 +377,7 @@ impl Drop for ServerProcess {
 fn run_cell(root: &Path, bin: &Path, args: &ClosedLoopArgs, cell: &Cell, out: &Path) -> Result<()> {
     let retention = cell.retention.to_string();
     let child = Command::new(bin)
-        .args([
-            "serve",
-            "--model",
-            "fixtures/model",
-            "--port",
-            "0",
-            "--quiet",
-        ])
+        .args(["serve", "--model", &args.model, "--port", "0", "--quiet"])
         .args(["--method", &cell.method, "--retention", &retention])
         .args(["--executed-rows", &args.query_every.to_string()])
         .current_dir(root)
@@ -626,6 +643,7 @@ fn markdown(rows: &[Row], args: &ClosedLoopArgs) -> String {
         "<!-- generated by `cargo xtask closed-loop`, do not edit (needs tools/requirements-eval.txt; not part of `cargo xtask reproduce`) -->\n\n",
     );
     s += "**Closed-loop success on Meta-World per method and retention, beside the open-loop proxy of the same cell**\n\n";
+    s += &format!("Policy `{}`.\n\n", args.model);
     s += "| Retention (%) | Method |";
     for t in TASKS {
         s += &format!(" {} |", t.trim_end_matches("-v3"));
@@ -897,20 +915,21 @@ mod tests {
         }
         let (root, work) = (dir.join("root"), dir.join("work"));
         // Report-only on a work directory that predates the record: nothing to compare.
-        check_model(&root, &work, true).expect("no record yet");
+        let m = "fixtures/model";
+        check_model(&root, m, &work, true).expect("no record yet");
         assert!(!work.join("model.txt").exists());
-        check_model(&root, &work, false).expect("recorded");
-        check_model(&root, &work, true).expect("same policy");
+        check_model(&root, m, &work, false).expect("recorded");
+        check_model(&root, m, &work, true).expect("same policy");
         let first = model_digest(&model).expect("digest");
         // One byte of the weights changed: another policy.
         std::fs::write(model.join("model.safetensors"), "model.safetensorz").expect("write");
         let second = model_digest(&model).expect("digest");
         assert_ne!(first, second);
         for report_only in [false, true] {
-            let e = check_model(&root, &work, report_only).expect_err("another policy");
+            let e = check_model(&root, m, &work, report_only).expect_err("another policy");
             assert!(
                 e.to_string().contains(&format!(
-                    "model.txt: its episodes were run with another fixtures/model (digest {first}, now {second})"
+                    "model.txt: its episodes were run with another policy (digest {first}, now {second} for fixtures/model)"
                 )),
                 "{e}"
             );
@@ -960,6 +979,34 @@ mod tests {
         assert_eq!(
             e.to_string(),
             "--shard: \"5/4\" is not I/N with 1 <= I <= N"
+        );
+        let a = ClosedLoopArgs::parse(
+            root,
+            &[
+                "--model",
+                "fixtures/model-deep",
+                "--out",
+                "docs/reports/deep",
+                "--methods",
+                "tvcache",
+                "--retentions",
+                "0.5",
+            ],
+        )
+        .expect("valid");
+        assert_eq!(
+            (a.model.as_str(), a.out.as_path(), a.methods, a.retentions),
+            (
+                "fixtures/model-deep",
+                Path::new("docs/reports/deep"),
+                Some("tvcache".to_owned()),
+                Some("0.5".to_owned())
+            )
+        );
+        let d = ClosedLoopArgs::parse(root, &[]).expect("defaults");
+        assert_eq!(
+            (d.model.as_str(), d.out, d.methods),
+            ("fixtures/model", root.join("docs/results"), None)
         );
         let e = ClosedLoopArgs::parse(root, &["--query-every", "0"]).expect_err("invalid");
         assert_eq!(

@@ -28,7 +28,7 @@ fn main() -> ExitCode {
         }
         _ => {
             eprintln!(
-                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer | cargo xtask closed-loop [--episodes-per-task N] [--vanilla-episodes-per-task M] [--seed-start S] [--query-every Q] [--max-env-steps H] [--shard I/N] [--python PATH] [--work DIR] [--report-only] | cargo xtask cross-width [--cpus Haswell,qemu64] [--episode DIR] [--retentions R]"
+                "usage: cargo xtask ci | cargo xtask reproduce [--check] | cargo xtask bench-peer | cargo xtask closed-loop [--episodes-per-task N] [--vanilla-episodes-per-task M] [--seed-start S] [--query-every Q] [--max-env-steps H] [--shard I/N] [--python PATH] [--work DIR] [--model DIR] [--out DIR] [--methods a,b] [--retentions r,…] [--report-only] | cargo xtask cross-width [--cpus Haswell,qemu64] [--episode DIR] [--retentions R]"
             );
             return ExitCode::from(2);
         }

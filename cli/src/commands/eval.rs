@@ -427,15 +427,15 @@ pub fn evaluate(
     let mut sets: BTreeMap<Vec<usize>, usize> = BTreeMap::new();
     for step in records.iter().flat_map(|r| &r.steps) {
         queries += 1;
-        for &l in &step.reuse_layers {
+        // The layers the selection chose (eq. 4), not only those where some token's reuse
+        // began: a chosen layer that no token joins still counts, and a set is always K long.
+        for &l in &step.chosen_layers {
             if let Some(c) = chosen.get_mut(l) {
                 *c += 1;
             }
         }
-        if !step.reuse_layers.is_empty() {
-            let mut set = step.reuse_layers.clone();
-            set.sort_unstable();
-            *sets.entry(set).or_default() += 1;
+        if !step.chosen_layers.is_empty() {
+            *sets.entry(step.chosen_layers.clone()).or_default() += 1;
         }
     }
     let router = RouterConfig::default();

@@ -33,8 +33,12 @@ pub struct StepRecord {
     pub effective_retention: f64,
     /// The sizes of the routing decision's sets.
     pub sets: SetSizes,
-    /// Reuse layers the schedule chose (TVCache) or applied (VLA-Cache).
+    /// The layers at which some visual token's reuse begins, as executed, ascending (TVCache's
+    /// and VLA-Cache's schedules; a chosen layer where no token joins is not among them).
     pub reuse_layers: Vec<usize>,
+    /// The `K` reuse layers TVCache's entropy-guided selection chose (paper §III-D, eq. 4),
+    /// ascending; empty for the other methods and for a query whose schedule did not run.
+    pub chosen_layers: Vec<usize>,
     /// Visual tokens reused at each layer, as executed.
     pub reused_per_layer: Vec<usize>,
     /// Visual tokens dropped at each layer (token pruning; caching methods drop none).
@@ -145,6 +149,10 @@ impl StepRecord {
                 p_reuse: stats.reuse_count(),
             },
             reuse_layers: stats.reuse_layers.clone(),
+            chosen_layers: stats
+                .layer_choice
+                .as_ref()
+                .map_or_else(Vec::new, |c| c.layers().to_vec()),
             reused_per_layer: out.reused_per_layer(),
             dropped_per_layer: out.dropped_per_layer(),
             skipped_layers: out.plan.skipped_layers(),

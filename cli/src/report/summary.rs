@@ -273,6 +273,7 @@ mod tests {
                 p_reuse: 3,
             },
             reuse_layers: vec![],
+            chosen_layers: vec![],
             dropped_per_layer: vec![0; reused.len()],
             reused_per_layer: reused,
             skipped_layers: vec![],

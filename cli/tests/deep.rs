@@ -1,0 +1,100 @@
+//! The 32-layer policy (`fixtures/model-deep/`) on the bundled reach episodes: it is as deep as
+//! the layer rules of the paper and of VLA-Cache need, and what they choose on it is what they
+//! say. The other command-line tests replay with the default `fixtures/model/` (8 layers).
+
+#![allow(clippy::unwrap_used)]
+
+use serde_json::Value;
+
+mod common;
+
+use common::{root, scratch, stderr, tvcache};
+
+/// The deep policy's directory.
+const DEEP: &str = "fixtures/model-deep";
+
+/// `tvcache run` with the deep policy on the reach fixtures.
+fn deep_report(method: &str, retention: &str) -> Value {
+    let json = scratch(&format!("deep-{method}")).join("report.json");
+    let o = tvcache(&[
+        "run",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--model",
+        DEEP,
+        "--method",
+        method,
+        "--retention",
+        retention,
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
+}
+
+/// Every query's `field` (a list of layers), in query order.
+fn per_query(r: &Value, field: &str) -> Vec<Vec<u64>> {
+    r["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|ep| ep["steps"].as_array().unwrap().iter())
+        .map(|st| {
+            st[field]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_u64().unwrap())
+                .collect()
+        })
+        .collect()
+}
+
+fn layers() -> u64 {
+    let text = std::fs::read_to_string(root().join(DEEP).join("config.json")).unwrap();
+    let config: Value = serde_json::from_str(&text).unwrap();
+    config["num_hidden_layers"].as_u64().unwrap()
+}
+
+#[test]
+fn the_deep_policy_has_room_for_the_layer_rules() {
+    let n = layers();
+    // OpenVLA's backbone has 32 layers; VLA-Cache's reuse layers {2, 6, 9, 11} are of 32.
+    assert!(n >= 24, "{n} layers");
+    let r = deep_report("tvcache", "0.25");
+    let chosen = per_query(&r, "chosen_layers");
+    let begun = per_query(&r, "reuse_layers");
+    assert!(
+        chosen.iter().any(|s| !s.is_empty()),
+        "no query chose reuse layers"
+    );
+    for (set, begun) in chosen.iter().zip(&begun) {
+        if set.is_empty() {
+            assert!(
+                begun.is_empty(),
+                "reuse began at {begun:?} without a choice"
+            );
+            continue;
+        }
+        // K = 4 layers pairwise at least d_min = 2 apart (paper §III-D, eq. 4).
+        assert_eq!(set.len(), 4, "{set:?}");
+        assert!(set.windows(2).all(|w| w[1] >= w[0] + 2), "{set:?}");
+        assert!(set.iter().all(|&l| l < n), "{set:?} of {n}");
+        // Reuse begins only at chosen layers.
+        assert!(begun.iter().all(|l| set.contains(l)), "{begun:?} ⊄ {set:?}");
+    }
+    if n == 32 {
+        // VLA-Cache's layers as published, not scaled; it chooses none.
+        let r = deep_report("vla-cache", "0.25");
+        let begun = per_query(&r, "reuse_layers");
+        assert!(
+            begun.iter().any(|s| !s.is_empty()),
+            "VLA-Cache reused nothing"
+        );
+        for (set, chosen) in begun.iter().zip(per_query(&r, "chosen_layers")) {
+            assert!(set.iter().all(|l| [2, 6, 9, 11].contains(l)), "{set:?}");
+            assert!(chosen.is_empty(), "{chosen:?}");
+        }
+    }
+}
