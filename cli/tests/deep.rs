@@ -8,47 +8,19 @@ use serde_json::Value;
 
 mod common;
 
-use common::{root, scratch, stderr, tvcache};
+use common::{per_query, reach_report_with, root};
 
 /// The deep policy's directory.
 const DEEP: &str = "fixtures/model-deep";
 
 /// `tvcache run` with the deep policy on the reach fixtures.
 fn deep_report(method: &str, retention: &str) -> Value {
-    let json = scratch(&format!("deep-{method}")).join("report.json");
-    let o = tvcache(&[
-        "run",
-        "--episodes",
-        "fixtures/episodes/reach",
-        "--model",
-        DEEP,
-        "--method",
+    reach_report_with(
         method,
-        "--retention",
         retention,
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
-}
-
-/// Every query's `field` (a list of layers), in query order.
-fn per_query(r: &Value, field: &str) -> Vec<Vec<u64>> {
-    r["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|ep| ep["steps"].as_array().unwrap().iter())
-        .map(|st| {
-            st[field]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_u64().unwrap())
-                .collect()
-        })
-        .collect()
+        &format!("deep-{method}"),
+        &["--model", DEEP],
+    )
 }
 
 fn layers() -> u64 {

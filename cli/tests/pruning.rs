@@ -8,7 +8,7 @@ use serde_json::Value;
 
 mod common;
 
-use common::reach_report as report;
+use common::{per_query, reach_report as report};
 
 /// The deterministic part of a report: the overall proxies, retention and FLOPs, and every
 /// step's FLOPs and drops per layer.
@@ -34,20 +34,7 @@ fn deterministic(r: &Value) -> String {
 
 /// Every step's visual tokens dropped at each layer, as executed.
 fn drops(r: &Value) -> Vec<Vec<u64>> {
-    r["episodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|ep| ep["steps"].as_array().unwrap().iter())
-        .map(|st| {
-            st["dropped_per_layer"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_u64().unwrap())
-                .collect()
-        })
-        .collect()
+    per_query(r, "dropped_per_layer")
 }
 
 #[test]

@@ -63,3 +63,22 @@ pub fn reach_report_with(method: &str, retention: &str, name: &str, extra: &[&st
     assert!(o.status.success(), "{}", stderr(&o));
     serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
 }
+
+/// Every query's `field` (a list of whole numbers, e.g. `dropped_per_layer`) across a report's
+/// episodes, in query order.
+pub fn per_query(r: &Value, field: &str) -> Vec<Vec<u64>> {
+    r["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|ep| ep["steps"].as_array().unwrap().iter())
+        .map(|st| {
+            st[field]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_u64().unwrap())
+                .collect()
+        })
+        .collect()
+}
