@@ -1,7 +1,7 @@
 //! Running cargo (the one that runs xtask, from `$CARGO`) in the workspace root.
 
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::{Child, Command, Stdio};
 
 use anyhow::{Context, Result, bail};
 
@@ -26,6 +26,15 @@ pub fn cargo_with_env(root: &Path, args: &[&str], env: &[(&str, &str)]) -> Resul
         bail!("cargo {} failed ({status})", args.join(" "));
     }
     Ok(())
+}
+
+/// Starts `cargo ARGS` with environment variables `env`, the terminal's output, and returns it
+/// running.
+pub fn spawn_cargo_with_env(root: &Path, args: &[&str], env: &[(&str, &str)]) -> Result<Child> {
+    command(root, args)
+        .envs(env.iter().copied())
+        .spawn()
+        .with_context(|| format!("starting cargo {}", args.join(" ")))
 }
 
 /// Runs `cargo ARGS` and returns its standard output (standard error goes to the terminal).

@@ -6,7 +6,8 @@
 //!   into a scratch directory, adds the OpenVLA-OFT FLOPs table (`tvcache flops`), and replaces
 //!   `docs/results/` with the result — or, with `--check`, compares the deterministic files
 //!   byte for byte with `docs/results/` and fails on the first difference ([`check_generated`]).
-//!   Timing files (names ending in `_timing`) are regenerated but never checked.
+//!   Timing files (names ending in `_timing`) are regenerated but never checked; the check's
+//!   sweep runs as one-thread shards side by side and `tvcache merge` joins them.
 //! - `bench-peer`: the burn forward and training step against PyTorch on the same work,
 //!   alternating, into `docs/results/peer_timing.md` (needs a PyTorch environment; never part of
 //!   the tests).

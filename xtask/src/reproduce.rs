@@ -1,11 +1,13 @@
 //! `cargo xtask ci` and `cargo xtask reproduce [--check]`.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::process::Child;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use serde_json::Value;
 
+use crate::cargo::spawn_cargo_with_env;
 use crate::{cargo, cargo_stdout, check_generated, flops_tables};
 
 /// The checks `.ci/run` runs: formatting, clippy, the README's test command, then the drift
@@ -82,15 +84,19 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
         "fixtures/model",
         "--cost-retentions",
         COST_RETENTIONS,
-        "--out",
-        &out,
     ];
-    // The check compares no timing, so it skips the paired Vanilla forward beside each query:
-    // half the forwards of the sweep.
-    if check {
+    let shards = if check {
+        // The check compares no timing, so it skips the paired Vanilla forward beside each
+        // query (half the forwards of the sweep) and runs the grid as shards side by side.
         sweep.push("--no-paired-timing");
-    }
-    cargo(root, &tvcache(&sweep))?;
+        let shards = check_shards()?;
+        sharded_sweep(root, &sweep, &scratch.0, shards)?;
+        shards
+    } else {
+        sweep.extend(["--out", &out]);
+        cargo(root, &tvcache(&sweep))?;
+        1
+    };
     let wall = started.elapsed().as_secs_f64();
 
     let results_path = scratch.0.join("results.jsonl");
@@ -153,7 +159,7 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
     if check {
         let n = check_generated(&docs, &tables)? + check_tree(&docs_figures, &figures)?;
         println!(
-            "docs/results: {n} deterministic files match a fresh run (sweep {wall:.0} s; timing files not checked)"
+            "docs/results: {n} deterministic files match a fresh run (sweep {wall:.0} s in {shards} shards; timing files not checked)"
         );
         return Ok(());
     }
@@ -193,6 +199,86 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
         names.join(", ")
     );
     Ok(())
+}
+
+/// Environment variable: how many shards the drift check's sweep runs side by side.
+const SHARDS_VAR: &str = "TVCACHE_CHECK_SHARDS";
+
+/// The drift check's shard count: [`SHARDS_VAR`] if set, else one per core the process may use.
+///
+/// Each shard runs on one thread (`RAYON_NUM_THREADS=1`). The forward gives the same bits on any
+/// thread count (`host.rs`, `row_regions_give_the_same_bits_on_any_thread_count`) and `tvcache
+/// merge` joins shards into the unsharded grid's tables (`cli/tests/sweep.rs`), so the check
+/// compares what one process would write. One process keeps a second core only partly busy (a
+/// replay took 8.4 s on two threads against 9.5 s on one); two one-thread shards use both.
+/// The timing sweep of `reproduce` stays one process: shards would time each other's load.
+fn check_shards() -> Result<usize> {
+    match std::env::var(SHARDS_VAR) {
+        Ok(text) => match text.trim().parse::<usize>() {
+            Ok(n) if n >= 1 => Ok(n),
+            _ => bail!("{SHARDS_VAR}: {text:?} is not a whole number of at least 1"),
+        },
+        Err(_) => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
+    }
+}
+
+/// Shards still running, killed when dropped (one failed, or xtask is leaving on an error).
+struct Running(Vec<(usize, Child)>);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// `tvcache sweep ARGS` as `shards` processes side by side (`--shard I/N`, one thread each, into
+/// `out/shard-I`), then `tvcache merge` of them into `out`. The first shard to fail stops the
+/// others.
+fn sharded_sweep(root: &Path, args: &[&str], out: &Path, shards: usize) -> Result<()> {
+    // Built once before the shards start, so they do not queue on cargo's build lock.
+    cargo(
+        root,
+        &["build", "--release", "--quiet", "-p", "tvcache-cli"],
+    )?;
+    let dirs: Vec<String> = (1..=shards)
+        .map(|i| {
+            out.join(format!("shard-{i}"))
+                .to_string_lossy()
+                .into_owned()
+        })
+        .collect();
+    let mut running = Running(Vec::new());
+    for (i, dir) in dirs.iter().enumerate() {
+        let shard = format!("{}/{shards}", i + 1);
+        let mut shard_args = args.to_vec();
+        shard_args.extend(["--shard", &shard, "--out", dir]);
+        let child =
+            spawn_cargo_with_env(root, &tvcache(&shard_args), &[("RAYON_NUM_THREADS", "1")])?;
+        running.0.push((i + 1, child));
+    }
+    while !running.0.is_empty() {
+        let mut i = 0;
+        while i < running.0.len() {
+            match running.0[i].1.try_wait()? {
+                Some(status) => {
+                    let (k, _) = running.0.swap_remove(i);
+                    if !status.success() {
+                        bail!("sweep shard {k}/{shards} failed ({status})");
+                    }
+                }
+                None => i += 1,
+            }
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let out = out.to_string_lossy().into_owned();
+    let mut merge = vec!["merge"];
+    merge.extend(dirs.iter().map(String::as_str));
+    merge.extend(["--out", &out]);
+    cargo(root, &tvcache(&merge))
 }
 
 /// The pictures' directory inside `docs/results/`.

@@ -17,22 +17,6 @@ pub(crate) fn check_block(c: &TextVisionAttention<'_>) -> Result<(), HeadsError>
     Ok(())
 }
 
-/// `Σ x` over a contiguous slice in eight independent lanes, so that the compiler can vectorise
-/// it (a single running `f32` sum is one dependent add per element).
-#[inline(always)]
-pub(crate) fn lane_sum(x: &[f32]) -> f32 {
-    const LANES: usize = 8;
-    let mut acc = [0.0f32; LANES];
-    let chunks = x.chunks_exact(LANES);
-    let tail = chunks.remainder();
-    for chunk in chunks {
-        for (a, &v) in acc.iter_mut().zip(chunk) {
-            *a += v;
-        }
-    }
-    acc.iter().sum::<f32>() + tail.iter().sum::<f32>()
-}
-
 /// The worked example of the tests: 2 heads, 2 text rows, 3 visual tokens. Head 0 spreads its
 /// attention (rows `[.5 .25 .25]` and `[.2 .1 .1]`); head 1 is one-hot on token 0 in its first row
 /// and has no visual mass in its second.
@@ -79,13 +63,5 @@ mod tests {
                 value: 0,
             }),
         );
-    }
-
-    #[test]
-    fn lane_sum_matches_a_plain_sum() {
-        // 1 + 2 + … + 21 = 231: two full lanes of 8 and a tail of 5.
-        let x: Vec<f32> = (1..=21).map(|v| v as f32).collect();
-        assert_eq!(lane_sum(&x), 231.0);
-        assert_eq!(lane_sum(&[]), 0.0);
     }
 }

@@ -1,9 +1,8 @@
-use tvcache_types::TextVisionAttention;
-
-use tvcache_types::entropy::{normalized_entropy, vectorized};
+use tvcache_types::entropy::entropy_from_sums;
+use tvcache_types::{SummedAttention, TextVisionAttention};
 
 use crate::HeadsError;
-use crate::block::{check_block, lane_sum};
+use crate::block::check_block;
 
 /// The weights of the head score `S = α·I − β·H`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,51 +50,46 @@ pub struct HeadScore {
 /// Scores every head of `C_l`: intensity, entropy and `S = α·I − β·H` (paper §III-C, eq. 2).
 ///
 /// Rows with no visual mass (every visual token dropped, say) count as fully spread: their
-/// entropy is the uniform maximum `ln L_v`, never NaN.
+/// entropy is the uniform maximum `ln L_v`, never NaN. A block that is still to be checked is
+/// scored faster through [`score_summed_heads`], which reads it once.
 pub fn score_heads(
     c: &TextVisionAttention<'_>,
     weights: ScoreWeights,
 ) -> Result<Vec<HeadScore>, HeadsError> {
     check_block(c)?;
     weights.validate()?;
-    // Per text row: its mass (for I) and its entropy (for H).
+    score_summed_heads(&SummedAttention::of(*c), weights)
+}
+
+/// [`score_heads`] from the row sums of a [`SummedAttention`] (the same bits): each text row's
+/// mass `Σ_j c_{i,j}` for `I`, and its normalised entropy from `(Σ_j c_{i,j}, Σ_j c_{i,j} ln
+/// c_{i,j})` for `H`.
+pub fn score_summed_heads(
+    summed: &SummedAttention<'_>,
+    weights: ScoreWeights,
+) -> Result<Vec<HeadScore>, HeadsError> {
+    let c = summed.attention();
+    check_block(&c)?;
+    weights.validate()?;
     let mut row_sums = Vec::with_capacity(c.text());
     let mut row_entropies = Vec::with_capacity(c.text());
-    // Only used for rows that are not contiguous in memory.
-    let mut scratch = Vec::new();
-    // Compiled for the CPU's widest vector unit: the row sums and entropies are the routing's
-    // hot loop (bit-identical results at every width, see `vectorized`).
-    // A plain loop, not an iterator chain: a closure handed to `map` would be compiled outside
-    // the vector unit's target features (it is not inlined into `vectorized`'s function).
     let mut scores = Vec::with_capacity(c.heads());
-    vectorized(
-        #[inline(always)]
-        || {
-            for n in 0..c.heads() {
-                row_sums.clear();
-                row_entropies.clear();
-                for row in c.head(n).rows() {
-                    let slice = match row.as_slice() {
-                        Some(slice) => slice,
-                        None => {
-                            scratch.clear();
-                            scratch.extend(row.iter().copied());
-                            &scratch
-                        }
-                    };
-                    row_sums.push(lane_sum(slice));
-                    row_entropies.push(normalized_entropy(slice));
-                }
-                let intensity = response_intensity(&row_sums);
-                let entropy = attention_entropy(&row_entropies);
-                scores.push(HeadScore {
-                    intensity,
-                    entropy,
-                    score: head_score(intensity, entropy, weights),
-                });
-            }
-        },
-    );
+    for n in 0..c.heads() {
+        row_sums.clear();
+        row_entropies.clear();
+        for i in 0..c.text() {
+            let sums = summed.row(n, i);
+            row_sums.push(sums.0);
+            row_entropies.push(entropy_from_sums(c.vision(), sums));
+        }
+        let intensity = response_intensity(&row_sums);
+        let entropy = attention_entropy(&row_entropies);
+        scores.push(HeadScore {
+            intensity,
+            entropy,
+            score: head_score(intensity, entropy, weights),
+        });
+    }
     Ok(scores)
 }
 
@@ -107,7 +101,7 @@ fn response_intensity(row_sums: &[f32]) -> f32 {
 
 /// `H_l^(n) = −(1/L_t) Σ_{i=1}^{L_t} Σ_{j=1}^{L_v} c̃_{i,j}^(n) log c̃_{i,j}^(n)`, with `c̃` each row
 /// normalised over the visual dimension  (paper §III-C, eq. 2), from the `L_t > 0` row entropies
-/// `−Σ_j c̃_{i,j} log c̃_{i,j}` ([`normalized_entropy`]).
+/// `−Σ_j c̃_{i,j} log c̃_{i,j}` ([`entropy_from_sums`]).
 fn attention_entropy(row_entropies: &[f32]) -> f32 {
     row_entropies.iter().sum::<f32>() / row_entropies.len() as f32
 }

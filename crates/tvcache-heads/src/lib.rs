@@ -28,7 +28,7 @@ mod task_tokens;
 
 pub use error::HeadsError;
 pub use head_filter::{HeadFilter, TaskSelection};
-pub use head_score::{HeadScore, ScoreWeights, score_heads};
+pub use head_score::{HeadScore, ScoreWeights, score_heads, score_summed_heads};
 pub use head_selection::{HeadBudget, select_heads};
 pub use relevance::{mean_head_relevance, token_relevance};
 pub use reuse_tokens::reuse_tokens;

@@ -1,5 +1,7 @@
-use ndarray::ArrayView2;
-use tvcache_types::{Capture, Frame, TextVisionAttention};
+use ndarray::{ArrayView2, ArrayView3, Axis};
+#[cfg(doc)]
+use tvcache_types::TextVisionAttention;
+use tvcache_types::{Capture, Frame};
 
 use crate::{MethodsError, Schedule};
 
@@ -20,8 +22,9 @@ pub struct PreviousStep<'a> {
 /// The attention a routed step reads, present and of the router's shape.
 #[derive(Debug)]
 pub(crate) struct Attention<'a> {
-    /// The per-head block at the relevance layer.
-    pub per_head: TextVisionAttention<'a>,
+    /// The per-head block at the relevance layer, its values not yet checked: the router checks
+    /// them ([`TextVisionAttention::new`], or in the pass that scores the heads).
+    pub per_head: ArrayView3<'a, f32>,
     /// What the layer schedule reads.
     pub layers: LayerInput<'a>,
 }
@@ -49,8 +52,8 @@ impl<'a> PreviousStep<'a> {
 
     /// The attention that the relevance (the per-head block of `relevance_layer`) and `schedule`
     /// read, or `None` if some of it was not captured; what is present must have `visual` visual
-    /// columns and one entry per layer of `layers`. Values are checked by the algorithm crates
-    /// that read them.
+    /// columns and one entry per layer of `layers`. Values are checked by the router and the
+    /// algorithm crates that read them.
     pub(crate) fn attention(
         &self,
         schedule: Schedule,
@@ -66,10 +69,10 @@ impl<'a> PreviousStep<'a> {
         let (Some(per_head), Some(input)) = (capture.per_head(relevance_layer), input) else {
             return Ok(None);
         };
-        let per_head = TextVisionAttention::new(per_head.view())?;
-        if per_head.vision() != visual {
+        let per_head = per_head.view();
+        if per_head.len_of(Axis(2)) != visual {
             return Err(MethodsError::AttentionVision {
-                vision: per_head.vision(),
+                vision: per_head.len_of(Axis(2)),
                 expected: visual,
             });
         }

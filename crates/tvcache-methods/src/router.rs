@@ -1,6 +1,6 @@
 use tvcache_heads::{
-    HeadBudget, ScoreWeights, TaskRule, reuse_tokens, score_heads, select_heads, select_task,
-    token_relevance,
+    HeadBudget, ScoreWeights, TaskRule, reuse_tokens, score_summed_heads, select_heads,
+    select_task, token_relevance,
 };
 use tvcache_layers::{
     DepthSchedule, LayersError, SelectionConfig, TvCacheSchedule, VlaCacheSchedule, layer_entropy,
@@ -9,7 +9,7 @@ use tvcache_layers::{
 use tvcache_similarity::SimilarityConfig;
 use tvcache_types::{
     BackboneInput, BackboneRequest, CaptureRequest, Frame, LayerAttention, Plan, Retention,
-    VisualGrid,
+    SummedAttention, TextVisionAttention, VisualGrid,
 };
 
 use crate::previous_step::LayerInput;
@@ -266,16 +266,21 @@ impl Router {
                 .static_tokens(previous.frames, current, &self.grid, self.retention)?;
         clock.lap(|t| &mut t.patch_similarity);
 
-        // §III-C: the head set M_l.
-        let c = attention.per_head;
-        let heads = match relevance {
-            Relevance::AllHeads => (0..c.heads()).collect(),
+        // §III-C: the head set M_l. Head filtering checks the block's values in the pass that
+        // scores it; without it, the check is a pass of its own (bookkeeping).
+        let (c, heads) = match relevance {
+            Relevance::AllHeads => {
+                let c = TextVisionAttention::new(attention.per_head)?;
+                clock.skip();
+                (c, (0..c.heads()).collect())
+            }
             Relevance::FilteredHeads => {
-                let scores: Vec<f32> = score_heads(&c, self.weights)?
+                let summed = SummedAttention::new(attention.per_head)?;
+                let scores: Vec<f32> = score_summed_heads(&summed, self.weights)?
                     .iter()
                     .map(|h| h.score)
                     .collect();
-                select_heads(&scores, self.head_budget)?
+                (summed.attention(), select_heads(&scores, self.head_budget)?)
             }
         };
         clock.lap(|t| &mut t.head_filtering);

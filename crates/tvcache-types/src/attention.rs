@@ -72,6 +72,84 @@ impl<'a> TextVisionAttention<'a> {
     }
 }
 
+/// A checked attention block with every text row's sums, `(Σ_j c_j, Σ_j c_j ln c_j)`
+/// ([`entropy::checked_sums`](crate::entropy::checked_sums)), in `[head][row]` order: what the
+/// head scores of eq. (2) read of each row.
+///
+/// [`SummedAttention::new`] checks the values in the pass that sums them, so a block that is
+/// scored is read once instead of twice (once to check, once to score).
+#[derive(Debug, Clone)]
+pub struct SummedAttention<'a> {
+    attention: TextVisionAttention<'a>,
+    sums: Vec<(f32, f32)>,
+}
+
+impl<'a> SummedAttention<'a> {
+    /// Checks `view` as [`TextVisionAttention::new`] does (the same error for the same block)
+    /// while summing its rows: a row whose sums flag a value that may be invalid (see
+    /// `checked_sums`) sends the whole block to that exact check.
+    pub fn new(view: ArrayView3<'a, f32>) -> Result<Self, TypesError> {
+        let (sums, all_valid) = row_sums(view);
+        let attention = if all_valid {
+            TextVisionAttention { view }
+        } else {
+            TextVisionAttention::new(view)?
+        };
+        Ok(SummedAttention { attention, sums })
+    }
+
+    /// The sums of an already checked block (the same values [`SummedAttention::new`] gives).
+    pub fn of(attention: TextVisionAttention<'a>) -> Self {
+        let (sums, _) = row_sums(attention.view);
+        SummedAttention { attention, sums }
+    }
+
+    /// The block.
+    pub fn attention(&self) -> TextVisionAttention<'a> {
+        self.attention
+    }
+
+    /// `(Σ_j c_j, Σ_j c_j ln c_j)` of text row `row` of head `head`.
+    pub fn row(&self, head: usize, row: usize) -> (f32, f32) {
+        self.sums[head * self.attention.text() + row]
+    }
+}
+
+/// Every row's `(Σ x, Σ x ln x)` in `[head][row]` order, and whether every row may be valid; in
+/// one pass compiled for the widest vector unit (bit-identical at every width, see
+/// [`vectorized`](crate::entropy::vectorized)). A row that is not contiguous in memory is copied
+/// into one scratch buffer first.
+fn row_sums(view: ArrayView3<'_, f32>) -> (Vec<(f32, f32)>, bool) {
+    let (heads, text, _) = view.dim();
+    let mut sums = Vec::with_capacity(heads * text);
+    let mut scratch = Vec::new();
+    // A plain loop, not an iterator chain: a closure handed to `map` would be compiled outside
+    // the vector unit's target features.
+    let all_valid = crate::entropy::vectorized(
+        #[inline(always)]
+        || {
+            let mut ok = true;
+            for head in view.outer_iter() {
+                for row in head.rows() {
+                    let slice = match row.to_slice() {
+                        Some(slice) => slice,
+                        None => {
+                            scratch.clear();
+                            scratch.extend(row.iter().copied());
+                            &scratch
+                        }
+                    };
+                    let (s, h, valid) = crate::entropy::checked_sums(slice);
+                    ok &= valid;
+                    sums.push((s, h));
+                }
+            }
+            ok
+        },
+    );
+    (sums, all_valid)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -114,6 +192,45 @@ mod tests {
                 ..
             }
         ));
+    }
+
+    #[test]
+    fn summed_blocks_check_as_plain_ones_and_sum_each_row() {
+        let mut a = Array3::<f32>::zeros((2, 3, 4));
+        a[[0, 1, 0]] = 0.5;
+        a[[0, 1, 3]] = 0.25;
+        a[[1, 2, 2]] = 1.0;
+        let summed = SummedAttention::new(a.view()).expect("valid");
+        let expected = 0.5 * 0.5f32.ln() + 0.25 * 0.25f32.ln();
+        let (s, h) = summed.row(0, 1);
+        assert_eq!(s, 0.75);
+        assert!((h - expected).abs() < 1e-6, "{h} vs {expected}");
+        assert_eq!(summed.row(1, 2), (1.0, 0.0));
+        assert_eq!(summed.row(1, 0), (0.0, 0.0));
+        // The same sums from a block checked before, and from a strided copy of it.
+        let of = SummedAttention::of(TextVisionAttention::new(a.view()).unwrap());
+        assert_eq!(of.sums, summed.sums);
+        let wide = ndarray::concatenate(Axis(2), &[a.view(), a.view()]).unwrap();
+        let strided = wide.slice_axis(Axis(2), ndarray::Slice::new(0, None, 2));
+        assert!(strided.as_slice().is_none());
+        let picked = a.select(Axis(2), &[0, 2, 0, 2]);
+        assert_eq!(
+            SummedAttention::new(strided).unwrap().sums,
+            SummedAttention::new(picked.view()).unwrap().sums
+        );
+        // Every invalid value gets the plain check's error, at the same position.
+        for bad in [f32::NAN, -0.5, f32::INFINITY, f32::NEG_INFINITY] {
+            a[[1, 0, 3]] = bad;
+            // Compared as messages: a NaN value is not equal to itself.
+            let plain = TextVisionAttention::new(a.view()).unwrap_err().to_string();
+            let summed = SummedAttention::new(a.view()).unwrap_err().to_string();
+            assert_eq!(summed, plain);
+            assert!(plain.contains("[head 1, text 0, vision 3]"), "{plain}");
+        }
+        // Finite values whose sum overflows are valid: flagged by the sums, cleared by the check.
+        let mut big = Array3::<f32>::zeros((1, 1, 2));
+        big.fill(f32::MAX);
+        assert!(SummedAttention::new(big.view()).is_ok());
     }
 
     #[test]

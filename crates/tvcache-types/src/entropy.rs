@@ -134,9 +134,10 @@ pub fn checked_normalized_entropy(row: &[f32]) -> (f32, bool) {
     (entropy_from_sums(row.len(), (s, h)), ok)
 }
 
-/// `ln s − (Σ x ln x)/s` from a row's length and sums, as [`normalized_entropy`] defines it.
+/// [`normalized_entropy`] of a row of `n` values from its sums `(s, Σ x ln x)` (as
+/// [`sum_and_x_ln_x`] or [`checked_sums`] give them): `ln s − (Σ x ln x)/s`, the same bits.
 #[inline(always)]
-fn entropy_from_sums(n: usize, (s, xlx): (f32, f32)) -> f32 {
+pub fn entropy_from_sums(n: usize, (s, xlx): (f32, f32)) -> f32 {
     if n <= 1 {
         return 0.0;
     }

@@ -9,7 +9,8 @@
 //! - [`TokenLayout`]: where BOS, visual, text, proprio and action tokens sit in a sequence.
 //! - [`Retention`]: a token-retention ratio `r ∈ (0, 1]` and the budgets derived from it.
 //! - [`TokenSet`]: a sorted set of visual-token indices.
-//! - [`TextVisionAttention`]: a read-only `[heads, text, vision]` attention block `C_l` (§III-C).
+//! - [`TextVisionAttention`]: a read-only `[heads, text, vision]` attention block `C_l` (§III-C);
+//!   [`SummedAttention`]: one with each text row's sums, from the pass that checked it.
 //! - [`CaptureRequest`], [`LayerAttention`], [`Capture`]: what a forward pass is asked to copy of
 //!   its attention, what it copied at one layer, and at every layer of a step; the model fills
 //!   them and the methods read them.
@@ -34,7 +35,7 @@ mod retention;
 pub mod stats;
 mod token_set;
 
-pub use attention::TextVisionAttention;
+pub use attention::{SummedAttention, TextVisionAttention};
 pub use backbone_input::{BackboneInput, BackboneRequest};
 pub use capture::{Capture, CaptureRequest, LayerAttention};
 pub use error::TypesError;
