@@ -56,8 +56,6 @@ pub fn score_heads(
     c: &TextVisionAttention<'_>,
     weights: ScoreWeights,
 ) -> Result<Vec<HeadScore>, HeadsError> {
-    check_block(c)?;
-    weights.validate()?;
     score_summed_heads(&SummedAttention::of(*c), weights)
 }
 
