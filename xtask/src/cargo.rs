@@ -18,9 +18,8 @@ pub fn cargo(root: &Path, args: &[&str]) -> Result<()> {
 
 /// [`cargo`] with environment variables `env` set for it and what it runs.
 pub fn cargo_with_env(root: &Path, args: &[&str], env: &[(&str, &str)]) -> Result<()> {
-    let status = command(root, args)
-        .envs(env.iter().copied())
-        .status()
+    let status = spawn_cargo_with_env(root, args, env)?
+        .wait()
         .with_context(|| format!("running cargo {}", args.join(" ")))?;
     if !status.success() {
         bail!("cargo {} failed ({status})", args.join(" "));
