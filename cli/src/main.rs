@@ -60,6 +60,11 @@ fn main() -> ExitCode {
             return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
         }
     };
+    // A bad `TVCACHE_MAX_ISA` is an error before any work, not a panic inside a kernel.
+    if let Err(e) = tvcache_types::simd::cap_from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::from(1);
+    }
     // A command that computes on this thread works in rayon's pool, so the forward's parallel
     // regions are joins rather than hand-offs to a pool thread
     // (`tvcache_model::join_thread_pool`). The server computes on its connections' threads and

@@ -222,6 +222,78 @@ fn frames_that_do_not_fit_the_model_are_rejected() {
     check_rejected(&data, &["episode.json", "actions", "5 dimensions", "4"]);
 }
 
+/// `tvcache run` of one reach episode with `TVCACHE_MAX_ISA` set to `isa`.
+fn run_capped(isa: &str, method: &str, name: &str) -> (std::process::Output, PathBuf) {
+    let json = scratch(name).join("report.json");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_tvcache"))
+        .args([
+            "run",
+            "--episodes",
+            "fixtures/episodes/reach",
+            "--method",
+            method,
+        ])
+        .args(["--retention", "0.25", "--json", json.to_str().unwrap()])
+        .env("TVCACHE_MAX_ISA", isa)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    (o, json)
+}
+
+/// Every step's actions, to the bit, and the report's deterministic part.
+fn actions_and_decisions(json: &Path) -> String {
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+    let mut out = deterministic(&r);
+    for ep in r["episodes"].as_array().unwrap() {
+        for st in ep["steps"].as_array().unwrap() {
+            for key in [
+                "actions",
+                "reused_per_layer",
+                "dropped_per_layer",
+                "chosen_layers",
+            ] {
+                out += &format!("{key}={}\n", st[key]);
+            }
+        }
+    }
+    out
+}
+
+/// The kernels capped to each narrower vector unit of this CPU give the same run to the bit:
+/// the property `reproduce --check` relies on across machines, checked on this one. A cap that
+/// names no unit is a one-line error that writes nothing.
+#[test]
+fn every_vector_width_gives_the_same_run() {
+    for method in ["vla-cache", "tvcache"] {
+        let (o, json) = run_capped("avx512", method, &format!("isa-wide-{method}"));
+        assert!(o.status.success(), "{}", stderr(&o));
+        let widest = actions_and_decisions(&json);
+        // The baseline computes each fused multiply-add in libm, about 50 times slower: one
+        // method.
+        let narrower: &[&str] = if method == "tvcache" {
+            &["avx2", "baseline"]
+        } else {
+            &["avx2"]
+        };
+        for &isa in narrower {
+            let (o, json) = run_capped(isa, method, &format!("isa-{isa}-{method}"));
+            assert!(o.status.success(), "{isa}: {}", stderr(&o));
+            assert!(
+                actions_and_decisions(&json) == widest,
+                "{method} capped to {isa} differs from the widest unit"
+            );
+        }
+    }
+    let (o, json) = run_capped("avx3", "tvcache", "isa-bad");
+    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(
+        stderr(&o).trim(),
+        "error: TVCACHE_MAX_ISA: `avx3` is not one of baseline, avx2, avx512"
+    );
+    assert!(!json.exists());
+}
+
 #[test]
 fn bad_flags_name_their_value() {
     let o = tvcache(&[

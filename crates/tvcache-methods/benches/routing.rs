@@ -259,9 +259,25 @@ fn main() {
     let started = Instant::now();
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!("routing cost per control step, ms (median of {STEPS} steps after {WARM_UP} warm-up)");
+    let isa = match tvcache_types::simd::cap_from_env() {
+        Ok(cap) => (tvcache_types::simd::active(), cap),
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    };
     println!(
         "machine: {cores} cores available, CPU {}; the routing runs on one thread",
         cpu_model()
+    );
+    println!(
+        "vector unit: {} (the CPU's widest: {}{})",
+        isa.0.name(),
+        tvcache_types::simd::Isa::detected().name(),
+        isa.1.map_or(String::new(), |c| format!(
+            "; capped by TVCACHE_MAX_ISA={}",
+            c.name()
+        ))
     );
     println!(
         "inputs: {LAYERS} layers × {HEADS} heads × {TEXT} text rows, ~{:.0}% of patches unchanged, \

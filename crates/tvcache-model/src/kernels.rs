@@ -22,10 +22,12 @@ use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use pulp::{Scalar, Simd, WithSimd};
-use tvcache_types::entropy::{LANES, sum_x_ln_x_before, vectorized};
+use tvcache_types::entropy::{LANES, mean_x_ln_x_before, vectorized};
 
 /// Query rows per block: the scores of a block share every load of the keys.
 const ROWS: usize = 4;
+// `Head::with_simd` runs a short last block as a block of 3, 2 or 1 rows.
+const _: () = assert!(ROWS == 4);
 
 /// The largest head dimension the attention kernel takes (LLaMA's and OpenVLA's is 128).
 pub const MAX_HEAD_DIM: usize = 256;
@@ -331,8 +333,24 @@ pub struct EntropyAttention {
     pub entropy_cpu: Duration,
 }
 
-/// At most this many query rows per task of [`attention_with_entropy`].
-const ENTROPY_ROWS: usize = 32;
+/// About this many query rows per task of [`attention_with_entropy`]. Measured against
+/// [`attention_into`] on the bundled policy's shape (282 rows and keys, 8 heads of 12, 2
+/// threads, AMD EPYC with AVX-512): 32 rows a task cost 3–9 % more time than it, 48–96 rows
+/// 0–5 %, two tasks of 141 rows 12–19 % (`docs/method.md`, "Capture cost").
+const ENTROPY_ROWS: usize = 64;
+
+/// The query rows of each task of [`attention_with_entropy`]: about `ENTROPY_ROWS` each, as
+/// many blocks as a multiple of `threads` so that they share the threads evenly, and each a
+/// whole number of the kernel's `ROWS`-row blocks but the last, so that no row runs alone.
+fn row_blocks(n_q: usize, threads: usize) -> Vec<Range<usize>> {
+    let threads = threads.max(1);
+    let units = n_q.div_ceil(ROWS);
+    let blocks = n_q.div_ceil(ENTROPY_ROWS * threads).max(1) * threads;
+    let blocks = blocks.min(units);
+    (0..blocks)
+        .map(|b| (b * units / blocks * ROWS).min(n_q)..((b + 1) * units / blocks * ROWS).min(n_q))
+        .collect()
+}
 
 /// [`attention_into`] that also returns, per query row, `Σ p̄ ln p̄` of the head-averaged
 /// probabilities (VLA-Cache's layer entropy is their mean, `planned::full_attention_entropy`).
@@ -355,12 +373,8 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
     let (batch, heads, kv_heads, n_q, n_k, hd) = (p.batch, p.heads, p.kv_heads, p.n_q, p.n_k, p.hd);
     let (keep, group, n_kp, block, scale) = (p.keep, p.group, p.n_kp, p.block, p.scale);
     let mask = p.mask;
-    // Blocks of at most ENTROPY_ROWS rows, as many as a multiple of the threads, so they share
-    // the threads evenly.
-    let threads = rayon::current_num_threads().max(1);
-    let blocks = n_q.div_ceil(ENTROPY_ROWS * threads).max(1) * threads;
-    let per_block = n_q.div_ceil(blocks).max(1);
-    let blocks = n_q.div_ceil(per_block);
+    let ranges = row_blocks(n_q, rayon::current_num_threads());
+    let blocks = ranges.len();
     struct Done {
         out: Vec<f32>,
         x_ln_x: Vec<f64>,
@@ -369,8 +383,7 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
         cpu: Duration,
     }
     let done: Vec<Done> = on_pool(batch * blocks, |task| {
-        let (b, first) = (task / blocks, (task % blocks) * per_block);
-        let rows = first..(first + per_block).min(n_q);
+        let (b, rows) = (task / blocks, ranges[task % blocks].clone());
         let len = rows.len();
         let kept_rows =
             keep.start.max(rows.start)..keep.end.min(rows.end).max(keep.start.max(rows.start));
@@ -445,15 +458,11 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
         let x_ln_x = vectorized(
             #[inline(always)]
             || {
-                sum.chunks_exact_mut(n_k)
-                    .zip(&visible)
-                    .map(|(row, &seen)| {
-                        for m in row[..seen].iter_mut() {
-                            *m /= heads as f32;
-                        }
-                        f64::from(sum_x_ln_x_before(row, seen))
-                    })
-                    .collect()
+                let mut sums = Vec::with_capacity(len);
+                for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
+                    sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
+                }
+                sums
             },
         );
         cpu += start.elapsed();
@@ -505,18 +514,22 @@ pub(crate) fn visible_keys(mask: &[bool]) -> usize {
     end
 }
 
-/// Runs `op` compiled for the widest vector unit the CPU has that `width` allows, else for the
-/// baseline.
+/// Runs `op` compiled for the widest vector unit the CPU has that `width` and
+/// `TVCACHE_MAX_ISA` (`tvcache_types::simd::ceiling`) allow, else for the baseline.
 #[inline(always)]
 pub(crate) fn dispatch<Op: WithSimd>(op: Op, width: Width) -> Op::Output {
     #[cfg(target_arch = "x86_64")]
     {
+        use tvcache_types::simd::{Isa, ceiling};
+        let top = ceiling();
         if width == Width::Widest
+            && top >= Isa::Avx512
             && let Some(simd) = pulp::x86::V4::try_new()
         {
             return Simd::vectorize(simd, op);
         }
         if width != Width::Baseline
+            && top >= Isa::Avx2
             && let Some(simd) = pulp::x86::V3::try_new()
         {
             return Simd::vectorize(simd, op);
@@ -593,13 +606,13 @@ impl WithSimd for Head<'_> {
         let mut i = 0;
         while i < n_q {
             let rows = (n_q - i).min(ROWS);
-            if rows == ROWS {
-                self.block::<S, ROWS>(simd, i, &mut scores, &mut lanes, &mut out);
-            } else {
-                for r in 0..rows {
-                    let scores = &mut scores[r * n_kp..];
-                    self.block::<S, 1>(simd, i + r, scores, &mut lanes, &mut out);
-                }
+            // A short last block runs as one block of its size: each row's numbers are the
+            // same whatever block it is in, and a block shares every key load among its rows.
+            match rows {
+                ROWS => self.block::<S, ROWS>(simd, i, &mut scores, &mut lanes, &mut out),
+                3 => self.block::<S, 3>(simd, i, &mut scores, &mut lanes, &mut out),
+                2 => self.block::<S, 2>(simd, i, &mut scores, &mut lanes, &mut out),
+                _ => self.block::<S, 1>(simd, i, &mut scores, &mut lanes, &mut out),
             }
             for r in 0..rows {
                 if self.keep.contains(&(i + r)) {
@@ -1152,7 +1165,7 @@ mod tests {
     /// heads in order, at every width; over more rows than one task takes, in two batches.
     #[test]
     fn entropy_attention_is_the_head_parallel_one() {
-        let (batch, heads, kv_heads, n_q, n_k, hd) = (2, 4, 2, 70, 75, 12);
+        let (batch, heads, kv_heads, n_q, n_k, hd) = (2, 4, 2, 150, 75, 12);
         let q = values(batch * heads * n_q * hd, 11);
         let k = values(batch * kv_heads * n_k * hd, 12);
         let v = values(batch * kv_heads * n_k * hd, 13);
@@ -1214,6 +1227,35 @@ mod tests {
             assert_eq!(bits(&kept), bits(&kept_want), "{width:?}");
             let sums: Vec<u64> = got.mean_x_ln_x.iter().map(|x| x.to_bits()).collect();
             assert_eq!(sums, want, "{width:?}");
+            // No kept rows: the heads add into the sums inside the kernel.
+            let fused = entropy_on(&input(None), &mut Vec::new(), width);
+            assert_eq!(bits(&fused.out), bits(&out), "{width:?}, fused");
+            let sums: Vec<u64> = fused.mean_x_ln_x.iter().map(|x| x.to_bits()).collect();
+            assert_eq!(sums, want, "{width:?}, fused");
+        }
+    }
+
+    /// Every row once, in order; whole kernel blocks but the last; a multiple of the threads
+    /// where there are rows enough.
+    #[test]
+    fn row_blocks_cover_the_rows_in_whole_kernel_blocks() {
+        for n_q in [0, 1, 3, 4, 5, 63, 64, 150, 282, 1000] {
+            for threads in [1, 2, 3, 16] {
+                let blocks = row_blocks(n_q, threads);
+                let mut next = 0;
+                for (i, r) in blocks.iter().enumerate() {
+                    assert_eq!(r.start, next, "{n_q} rows, {threads} threads: {blocks:?}");
+                    assert!(!r.is_empty(), "{n_q}, {threads}: {blocks:?}");
+                    if i + 1 < blocks.len() {
+                        assert_eq!(r.len() % ROWS, 0, "{n_q}, {threads}: {blocks:?}");
+                    }
+                    next = r.end;
+                }
+                assert_eq!(next, n_q, "{n_q}, {threads}: {blocks:?}");
+                if n_q.div_ceil(ROWS) >= threads {
+                    assert_eq!(blocks.len() % threads, 0, "{n_q}, {threads}: {blocks:?}");
+                }
+            }
         }
     }
 

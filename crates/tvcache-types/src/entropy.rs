@@ -6,11 +6,19 @@
 //! vectorises, accurate to a few ulp of `f32`, instead of a libm call per element; and the loops
 //! that run it are compiled for the widest vector unit the CPU has ([`vectorized`]).
 
-/// `ln x` for positive normal `x`, branch-free and vectorisable; relative error below 1e-6.
+/// `ln x` for positive normal `x`, branch-free and vectorisable; error below 2e-7 of
+/// `max(|ln x|, 1)` (the test sweeps `1e-30..1e30`).
 ///
 /// Splits `x = m · 2^e` with `m ∈ [√½, √2)` — by offsetting the bit pattern with that of `√½`,
-/// so no comparison is needed — and evaluates `ln m = 2·atanh(t)`, `t = (m − 1)/(m + 1)`, by its
-/// odd series to `t⁹` (`|t| ≤ 0.172`, truncation below 1e-9).
+/// so no comparison is needed — and evaluates `ln m = 2·atanh(t)`, `t = (m − 1)/(m + 1)`, as
+/// `t·(2 + c₁t² + c₂t⁴)`: the series' first term and a two-term fit of the rest over
+/// `|t| ≤ (√2 − 1)/(√2 + 1) ≈ 0.172` (weighted least squares iterated towards equal ripple),
+/// whose truncation error, 3.4e-8 on `ln m`, is below the rounding of an `f32` result (the
+/// series itself needs `t⁹` for that: four more operations per element).
+///
+/// Of zero, and of a subnormal `x`, it gives a finite value between −89 and −87 (the exponent
+/// field reads as −127), never `−∞` or NaN, so `x · fast_ln(x)` is `−0` for a zero and below
+/// 1.1e-36 in magnitude for a subnormal, without a branch or a clamp.
 #[inline(always)]
 pub fn fast_ln(x: f32) -> f32 {
     const SQRT_HALF_BITS: i32 = 0x3f35_04f3;
@@ -19,14 +27,14 @@ pub fn fast_ln(x: f32) -> f32 {
     let m = f32::from_bits(((shifted & 0x007f_ffff) + SQRT_HALF_BITS) as u32);
     let t = (m - 1.0) / (m + 1.0);
     let t2 = t * t;
-    let series =
-        t * (2.0 + t2 * (2.0 / 3.0 + t2 * (2.0 / 5.0 + t2 * (2.0 / 7.0 + t2 * (2.0 / 9.0)))));
+    let series = t * (2.0 + t2 * (0.666_534_3 + t2 * 0.412_872_6));
     e as f32 * std::f32::consts::LN_2 + series
 }
 
 /// Runs `kernel` compiled for the widest vector unit of this CPU that the build dispatches to (on
 /// x86-64: AVX-512 where present, else AVX2 with FMA, else the SSE2 baseline), chosen at run
-/// time, so one build is fast on every machine. The functions of this module are inlined into the kernel; callers
+/// time, so one build is fast on every machine; `TVCACHE_MAX_ISA` caps the width
+/// ([`crate::simd`]). The functions of this module are inlined into the kernel; callers
 /// mark their closure `#[inline(always)]` so its loops are compiled there too.
 ///
 /// The results are bit-identical at every width: each lane does the same IEEE operations (Rust
@@ -36,10 +44,16 @@ pub fn fast_ln(x: f32) -> f32 {
 pub fn vectorized<R>(kernel: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
-        if let Some(simd) = pulp::x86::V4::try_new() {
+        use crate::simd::{Isa, ceiling};
+        let top = ceiling();
+        if top >= Isa::Avx512
+            && let Some(simd) = pulp::x86::V4::try_new()
+        {
             return pulp::Simd::vectorize(simd, kernel);
         }
-        if let Some(simd) = pulp::x86::V3::try_new() {
+        if top >= Isa::Avx2
+            && let Some(simd) = pulp::x86::V3::try_new()
+        {
             return pulp::Simd::vectorize(simd, kernel);
         }
     }
@@ -50,8 +64,8 @@ pub fn vectorized<R>(kernel: impl FnOnce() -> R) -> R {
 /// every width without the width changing the order of the additions.
 pub const LANES: usize = 16;
 
-/// `(Σ_j x_j, Σ_j x_j ln x_j)` over `row`, with the `0 · ln 0 = 0` convention (subnormal
-/// entries, which contribute below 1e-36, count as zero).
+/// `(Σ_j x_j, Σ_j x_j ln x_j)` over `row`, with the `0 · ln 0 = 0` convention: a zero adds
+/// `−0`, which changes no sum, and a subnormal entry adds below 1.1e-36 ([`fast_ln`]).
 #[inline(always)]
 pub fn sum_and_x_ln_x(row: &[f32]) -> (f32, f32) {
     let (s, h, _) = checked_sums(row);
@@ -98,20 +112,48 @@ pub fn sum_x_ln_x(row: &[f32]) -> f32 {
 
 /// [`sum_x_ln_x`] of a row whose entries from `nonzero` on are zero (a causally masked
 /// attention row), with the same bits, reading only the entries up to `nonzero` rounded up to
-/// whole [`LANES`] chunks: a zero adds `0 · ln 0 = +0` to a sum that starts at `+0` and stays
-/// non-positive, which leaves it unchanged, so the skipped chunks and the tail change nothing.
+/// whole [`LANES`] chunks: a zero adds `0 · fast_ln(0) = −0` to a sum that starts at `+0`,
+/// which leaves it unchanged (`+0 + −0 = +0`), so the skipped chunks and the tail change
+/// nothing.
 #[inline(always)]
 pub fn sum_x_ln_x_before(row: &[f32], nonzero: usize) -> f32 {
-    let whole = row.len() - row.len() % LANES;
-    let read = nonzero.div_ceil(LANES) * LANES;
-    sum_x_ln_x(if read <= whole { &row[..read] } else { row })
+    sum_x_ln_x(readable_prefix(row, nonzero))
 }
 
+/// [`sum_x_ln_x_before`] of the row divided by `count` (`x_j / count` for every entry, a head
+/// mean from a head sum), with the same bits as dividing the row first, in one pass and without
+/// writing it.
+#[inline(always)]
+pub fn mean_x_ln_x_before(row: &[f32], nonzero: usize, count: f32) -> f32 {
+    let row = readable_prefix(row, nonzero);
+    let mut xlx = [0.0f32; LANES];
+    let chunks = row.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        for i in 0..LANES {
+            xlx[i] += x_ln_x(chunk[i] / count);
+        }
+    }
+    let mut h: f32 = xlx.iter().sum();
+    for &x in tail {
+        h += x_ln_x(x / count);
+    }
+    h
+}
+
+/// The entries [`sum_x_ln_x_before`] reads: up to `nonzero` rounded up to whole [`LANES`]
+/// chunks, or the whole row when that reaches into its tail.
+#[inline(always)]
+fn readable_prefix(row: &[f32], nonzero: usize) -> &[f32] {
+    let whole = row.len() - row.len() % LANES;
+    let read = nonzero.div_ceil(LANES) * LANES;
+    if read <= whole { &row[..read] } else { row }
+}
+
+/// `x ln x`, no branch: zero and subnormal `x` are handled by [`fast_ln`] staying finite there.
 #[inline(always)]
 fn x_ln_x(x: f32) -> f32 {
-    let positive = x >= f32::MIN_POSITIVE;
-    let v = x * fast_ln(x.max(f32::MIN_POSITIVE));
-    if positive { v } else { 0.0 }
+    x * fast_ln(x)
 }
 
 /// Shannon entropy (nats) of a non-negative row after normalising it to sum to one:
@@ -195,17 +237,60 @@ mod tests {
         }
     }
 
+    /// The head mean's sum from the head sum, in one pass: the bits of dividing first.
+    #[test]
+    fn a_mean_is_the_divided_row_to_the_bit() {
+        for n in [1, 15, 16, 17, 40, 282] {
+            for nonzero in [0, 1, n / 2, n] {
+                let row: Vec<f32> = (0..n)
+                    .map(|j| {
+                        if j < nonzero {
+                            (j * 53 % 97) as f32 / 13.0
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                for count in [1.0f32, 3.0, 8.0] {
+                    let divided: Vec<f32> = row.iter().map(|&x| x / count).collect();
+                    let (one_pass, two) = (
+                        mean_x_ln_x_before(&row, nonzero, count),
+                        sum_x_ln_x_before(&divided, nonzero),
+                    );
+                    assert_eq!(
+                        one_pass.to_bits(),
+                        two.to_bits(),
+                        "n {n}, {nonzero}, {count}"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn fast_ln_matches_libm() {
         let mut x = 1e-30f32;
         while x < 1e30 {
-            let (fast, exact) = (fast_ln(x), x.ln());
+            let (fast, exact) = (fast_ln(x), f64::from(x).ln());
             assert!(
-                (fast - exact).abs() <= 1e-6 * exact.abs().max(1.0),
+                (f64::from(fast) - exact).abs() <= 2e-7 * exact.abs().max(1.0),
                 "ln({x}): {fast} vs {exact}"
             );
-            x *= 1.37;
+            x *= 1.0137;
         }
+    }
+
+    /// Zero and every subnormal class: finite, so `x · fast_ln(x)` is `−0` or tiny.
+    #[test]
+    fn fast_ln_is_finite_below_the_normal_range() {
+        for bits in [0u32, 1, 2, 0x0000_ffff, 0x0040_0000, 0x007f_ffff] {
+            let x = f32::from_bits(bits);
+            let l = fast_ln(x);
+            assert!((-89.0..-87.0).contains(&l), "fast_ln({x:e}) = {l}");
+            assert!((x * l).abs() < 1.1e-36, "{x:e} · {l}");
+        }
+        assert_eq!((0.0f32 * fast_ln(0.0)).to_bits(), (-0.0f32).to_bits());
+        assert_eq!(sum_x_ln_x(&[0.0; 40]).to_bits(), 0.0f32.to_bits());
     }
 
     proptest::proptest! {

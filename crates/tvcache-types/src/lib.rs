@@ -19,6 +19,7 @@
 //! - [`Plan`]: the fate of every visual token at every layer (compute, reuse or drop), the
 //!   contract between the methods that decide and the model that executes.
 //! - [`entropy`]: the Shannon entropy of attention rows used by eqs. (2) and (3).
+//! - [`simd`]: which vector unit the kernels run on (`TVCACHE_MAX_ISA` caps it).
 //! - [`stats`]: medians and percentiles shared by reports and benchmarks.
 #![deny(missing_docs)]
 
@@ -32,6 +33,7 @@ mod grid;
 mod layout;
 mod plan;
 mod retention;
+pub mod simd;
 pub mod stats;
 mod token_set;
 
