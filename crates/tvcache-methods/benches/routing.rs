@@ -9,7 +9,9 @@
 //! attention rows are softmax-normalised over the visual tokens and scaled by a visual share
 //! below one, with a few sharp heads and many diffuse ones, and layers of varying focus.
 //!
-//! Run with `cargo bench -p tvcache-methods --bench routing`. Single-threaded.
+//! Run with `cargo bench -p tvcache-methods --bench routing`. Single-threaded. It prints the
+//! vector unit the loops ran on; `TVCACHE_MAX_ISA=avx2` (or `baseline`) runs a narrower CPU's
+//! path on a wider one.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
