@@ -283,6 +283,7 @@ fn attention_on(
             keep: keep.clone(),
             probs,
             accumulate: false,
+            kept_keys: None,
         };
         dispatch(head, width)
     };
@@ -425,6 +426,9 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
                 keep: 0..len,
                 probs: if fused { &mut sum } else { &mut local },
                 accumulate: fused && h > 0,
+                // The head sums start as zeros and every head's row is 0 past its last visible
+                // key: only the visible part is written and added.
+                kept_keys: fused.then_some(&visible[..]),
             };
             let o = dispatch(head, width);
             for r in 0..len {
@@ -591,6 +595,10 @@ struct Head<'a> {
     /// Add the kept rows' probabilities to what `probs` holds instead of overwriting it (the
     /// head sums of [`attention_with_entropy`]).
     accumulate: bool,
+    /// `[n_q]`: per row, how many of its probabilities go to `probs` (the rest are exactly 0,
+    /// past the row's last visible key, and `probs` holds zeros there already); `None`: all
+    /// `n_k`.
+    kept_keys: Option<&'a [usize]>,
 }
 
 impl WithSimd for Head<'_> {
@@ -617,7 +625,8 @@ impl WithSimd for Head<'_> {
             for r in 0..rows {
                 if self.keep.contains(&(i + r)) {
                     let at = (i + r - self.keep.start) * n_k;
-                    let (kept, row) = (&mut self.probs[at..at + n_k], &scores[r * n_kp..][..n_k]);
+                    let len = self.kept_keys.map_or(n_k, |v| v[i + r]);
+                    let (kept, row) = (&mut self.probs[at..at + len], &scores[r * n_kp..][..len]);
                     if self.accumulate {
                         for (k, &p) in kept.iter_mut().zip(row) {
                             *k += p;
