@@ -229,7 +229,7 @@ fn run_capped(isa: &str, method: &str, name: &str) -> (std::process::Output, Pat
         .args([
             "run",
             "--episodes",
-            "fixtures/episodes/reach",
+            "fixtures/episodes/reach/ep_100",
             "--method",
             method,
         ])
