@@ -867,6 +867,7 @@ fn matmul_on(x: &[f32], n: usize, w: &PackedWeight, out: &mut [f32], width: Widt
             x,
             w,
             out: out.chunks_exact_mut(w.m).collect(),
+            hint: Hint::detect(),
         },
         width,
     );
@@ -878,6 +879,7 @@ struct MatmulRows<'a> {
     x: &'a [f32],
     w: &'a PackedWeight,
     out: Vec<&'a mut [f32]>,
+    hint: Hint,
 }
 
 impl WithSimd for MatmulRows<'_> {
@@ -903,11 +905,16 @@ impl MatmulRows<'_> {
         let regs = PANEL / S::F32_LANES;
         let zero = simd.splat_f32s(0.0);
         let mut lanes = [0.0f32; PANEL];
-        for p in 0..m.div_ceil(PANEL) {
+        let panels = m.div_ceil(PANEL);
+        let blocks = n.div_ceil(R);
+        for p in 0..panels {
             let (panel, _) = S::as_simd_f32s(&self.w.data[p * d * PANEL..(p + 1) * d * PANEL]);
+            let next =
+                (p + 1 < panels).then(|| &self.w.data[(p + 1) * d * PANEL..(p + 2) * d * PANEL]);
             let width = (m - p * PANEL).min(PANEL);
             let at = p * PANEL;
             let mut i = 0;
+            let mut block = 0;
             while i < n {
                 let rows = (n - i).min(R);
                 // A short last block repeats its last row; only real rows are written.
@@ -916,7 +923,12 @@ impl MatmulRows<'_> {
                     &self.x[row * d..(row + 1) * d]
                 });
                 let mut acc = [[zero; PANEL]; R];
+                let ahead = next.map(|next| Prefetch::share(next, block, blocks, d));
+                let mut issued = 0;
                 for k in 0..d {
+                    if let Some(ahead) = ahead {
+                        ahead.step(self.hint, k, &mut issued);
+                    }
                     let wk = &panel[k * regs..(k + 1) * regs];
                     for r in 0..R {
                         let xv = simd.splat_f32s(x[r][k]);
@@ -931,8 +943,84 @@ impl MatmulRows<'_> {
                     self.out[i + r][at..at + width].copy_from_slice(&lanes[..width]);
                 }
                 i += rows;
+                block += 1;
             }
         }
+    }
+}
+
+/// Bytes the hardware moves per cache line.
+const LINE: usize = 64;
+
+/// The cache lines of the next weight panel that one row block asks for ahead of use, spread
+/// over its `d` steps: every row block of a panel asks for an equal share, so the next panel
+/// arrives from memory while this one is computed on instead of stalling the next panel's first
+/// row block. A prefetch only hints; it changes no value.
+#[derive(Clone, Copy)]
+struct Prefetch<'a> {
+    next: &'a [f32],
+    from: usize,
+    count: usize,
+    d: usize,
+}
+
+impl<'a> Prefetch<'a> {
+    /// Row block `block`'s share (of `blocks`) of `next`'s lines, for `d` steps.
+    fn share(next: &'a [f32], block: usize, blocks: usize, d: usize) -> Self {
+        let lines = size_of_val(next).div_ceil(LINE);
+        let share = lines.div_ceil(blocks);
+        let from = (block * share).min(lines);
+        Prefetch {
+            next,
+            from,
+            count: share.min(lines - from),
+            d,
+        }
+    }
+
+    /// Asks `hint`, at step `k`, for the lines due by the end of step `k`; `issued` counts
+    /// those already asked for.
+    #[inline(always)]
+    fn step(self, hint: Hint, k: usize, issued: &mut usize) {
+        self.due(k, issued, |at| hint.prefetch(&self.next[at..]));
+    }
+
+    /// The first element of every line due by the end of step `k` and not yet `issued`, in
+    /// order, to `ask`.
+    #[inline(always)]
+    fn due(self, k: usize, issued: &mut usize, mut ask: impl FnMut(usize)) {
+        while *issued < self.count && *issued * self.d < (k + 1) * self.count {
+            ask((self.from + *issued) * (LINE / size_of::<f32>()));
+            *issued += 1;
+        }
+    }
+}
+
+/// The instruction that asks for a cache line ahead of use (x86-64's `prefetcht1`, into the
+/// second-level cache: the first holds the panel in use); elsewhere nothing.
+#[derive(Clone, Copy)]
+struct Hint {
+    #[cfg(target_arch = "x86_64")]
+    sse: Option<pulp::core_arch::x86::Sse>,
+}
+
+impl Hint {
+    fn detect() -> Self {
+        Hint {
+            #[cfg(target_arch = "x86_64")]
+            sse: pulp::core_arch::x86::Sse::try_new(),
+        }
+    }
+
+    #[inline(always)]
+    fn prefetch(self, at: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(sse) = self.sse {
+            use std::arch::x86_64::_MM_HINT_T1;
+            sse._mm_prefetch::<_MM_HINT_T1>(at.as_ptr().cast());
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = at;
     }
 }
 
@@ -1151,6 +1239,34 @@ mod tests {
                 let got: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
                 assert_eq!(got, want, "{n}×{d}×{m} at {width:?}");
             }
+        }
+    }
+
+    #[test]
+    fn the_row_blocks_ask_for_every_line_of_the_next_panel_once() {
+        let per_line = LINE / size_of::<f32>();
+        for (len, blocks, d) in [
+            (96 * PANEL, 1, 96),
+            (256 * PANEL, 10, 256),
+            (256 * PANEL, 38, 256),
+            (40, 3, 7),
+            (17, 5, 2),
+        ] {
+            let next = vec![0.0f32; len];
+            let mut asked = Vec::new();
+            for block in 0..blocks {
+                let ahead = Prefetch::share(&next, block, blocks, d);
+                let mut issued = 0;
+                for k in 0..d {
+                    ahead.due(k, &mut issued, |at| asked.push(at));
+                }
+                assert_eq!(
+                    issued, ahead.count,
+                    "block {block} of {blocks} asks for its whole share by step {d}"
+                );
+            }
+            let lines: Vec<usize> = (0..len.div_ceil(per_line)).map(|l| l * per_line).collect();
+            assert_eq!(asked, lines, "{len} values, {blocks} blocks, {d} steps");
         }
     }
 
