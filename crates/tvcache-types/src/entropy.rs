@@ -104,10 +104,30 @@ pub fn checked_sums(row: &[f32]) -> (f32, f32, bool) {
     (s, h, s.is_finite() && least >= 0.0)
 }
 
-/// `Σ_j x_j ln x_j` alone.
+/// `Σ_j x_j ln x_j` alone: the same additions in the same order as [`checked_sums`], so the
+/// same bits.
 #[inline(always)]
 pub fn sum_x_ln_x(row: &[f32]) -> f32 {
-    sum_and_x_ln_x(row).1
+    scaled_x_ln_x(row, |x| x)
+}
+
+/// `Σ_j y_j ln y_j` for `y_j = scale(x_j)`, in [`LANES`] partial sums added in lane order, then
+/// the tail: [`checked_sums`]' order.
+#[inline(always)]
+fn scaled_x_ln_x(row: &[f32], scale: impl Fn(f32) -> f32) -> f32 {
+    let mut xlx = [0.0f32; LANES];
+    let chunks = row.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        for i in 0..LANES {
+            xlx[i] += x_ln_x(scale(chunk[i]));
+        }
+    }
+    let mut h: f32 = xlx.iter().sum();
+    for &x in tail {
+        h += x_ln_x(scale(x));
+    }
+    h
 }
 
 /// [`sum_x_ln_x`] of a row whose entries from `nonzero` on are zero (a causally masked
@@ -125,20 +145,7 @@ pub fn sum_x_ln_x_before(row: &[f32], nonzero: usize) -> f32 {
 /// writing it.
 #[inline(always)]
 pub fn mean_x_ln_x_before(row: &[f32], nonzero: usize, count: f32) -> f32 {
-    let row = readable_prefix(row, nonzero);
-    let mut xlx = [0.0f32; LANES];
-    let chunks = row.chunks_exact(LANES);
-    let tail = chunks.remainder();
-    for chunk in chunks {
-        for i in 0..LANES {
-            xlx[i] += x_ln_x(chunk[i] / count);
-        }
-    }
-    let mut h: f32 = xlx.iter().sum();
-    for &x in tail {
-        h += x_ln_x(x / count);
-    }
-    h
+    scaled_x_ln_x(readable_prefix(row, nonzero), |x| x / count)
 }
 
 /// The entries [`sum_x_ln_x_before`] reads: up to `nonzero` rounded up to whole [`LANES`]

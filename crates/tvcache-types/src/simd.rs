@@ -56,7 +56,13 @@ pub fn parse_cap(value: &str) -> Result<Isa, String> {
     Isa::ALL
         .into_iter()
         .find(|isa| isa.name() == value)
-        .ok_or_else(|| format!("{MAX_ISA_VAR}: `{value}` is not one of baseline, avx2, avx512"))
+        .ok_or_else(|| {
+            let names: Vec<&str> = Isa::ALL.iter().map(|isa| isa.name()).collect();
+            format!(
+                "{MAX_ISA_VAR}: `{value}` is not one of {}",
+                names.join(", ")
+            )
+        })
 }
 
 /// The cap the environment sets: `None` where `TVCACHE_MAX_ISA` is unset or empty. Programs
