@@ -381,7 +381,7 @@ impl HeadGrad<'_, '_> {
         for r in 0..R {
             let row = first + r;
             let p = &mut p[r * n_p..][..seen];
-            kernels::softmax(p, &pair.mask[row * n_p..][..seen], scale);
+            kernels::softmax(simd, p, &pair.mask[row * n_p..][..seen], scale);
             let ds = &mut ds[r * n_p..][..seen];
             // rowsum(P ⊙ ∂L/∂P), then ∂L/∂S in place of ∂L/∂P.
             let mut acc = [0.0f32; LANES];

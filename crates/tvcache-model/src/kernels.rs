@@ -689,41 +689,69 @@ impl Head<'_> {
         for r in 0..R {
             let mask = &self.mask[(first + r) * n_kp..][..seen];
             let row = &mut scores[r * n_kp..(r + 1) * n_kp];
-            softmax(&mut row[..seen], mask, self.scale);
+            softmax(simd, &mut row[..seen], mask, self.scale);
             row[seen..].fill(0.0);
         }
         // Values: out[r][d] = Σ_j p[r][j]·v[j][d] in LANES partial sums (key j into sum
-        // j mod LANES), `LANES / w` registers per sum set; partial sum `l` of output
-        // `o = r·hd + d` goes to `lanes[l·R·hd + o]`, and the partial sums are added in lane
-        // order for all the block's outputs at once, in vectors (rather than one output's chain
-        // after another's).
+        // j mod LANES, in the order of j), `LANES / w` registers per sum set; the partial sums
+        // of output `o = r·hd + d` go to `lanes[o·LANES..]` and are added in lane order.
         let regs = LANES / w;
-        let outputs = R * hd;
-        for d in 0..hd {
-            let mut acc = [[zero; LANES]; R];
-            for jc in (0..seen_regs).step_by(regs) {
-                for r in 0..R {
-                    let (p, _) = S::as_simd_f32s(&scores[r * n_kp..(r + 1) * n_kp]);
-                    for k in 0..regs {
-                        acc[r][k] =
-                            simd.mul_add_f32s(p[jc + k], vt[d * row_regs + jc + k], acc[r][k]);
-                    }
-                }
-            }
-            for (r, sums) in acc.iter().enumerate() {
-                let at = (r * hd + d) * LANES;
-                let (lane_regs, _) = S::as_mut_simd_f32s(&mut lanes[at..at + LANES]);
-                lane_regs.copy_from_slice(&sums[..regs]);
+        let p: [&[S::f32s]; R] =
+            std::array::from_fn(|r| S::as_simd_f32s(&scores[r * n_kp..(r + 1) * n_kp]).0);
+        let mut d = 0;
+        // With one register per sum set, four head dimensions at a time: 4·R chains of FMAs
+        // instead of R, so the FMAs are not held up by each other's latency, and every
+        // probability loaded serves four of them. The sums are the same, in the same order.
+        if regs == 1 {
+            while d + 4 <= hd {
+                values::<S, R, 4>(simd, &p, vt, [d, hd, row_regs, seen_regs, regs], lanes);
+                d += 4;
             }
         }
+        while d < hd {
+            values::<S, R, 1>(simd, &p, vt, [d, hd, row_regs, seen_regs, regs], lanes);
+            d += 1;
+        }
         // Output `o = r·hd + d` of the block is `out[first·hd + o]`: the block's rows are
-        // contiguous, so the partial sums are added there directly.
-        let sums = &mut out[first * hd..first * hd + outputs];
-        sums.fill(0.0);
-        for l in 0..LANES {
-            for (o, s) in sums.iter_mut().enumerate() {
-                *s += lanes[o * LANES + l];
+        // contiguous, so the partial sums are added there directly, one output's in lane order
+        // after another's.
+        let sums = &mut out[first * hd..first * hd + R * hd];
+        for (s, part) in sums.iter_mut().zip(lanes.chunks_exact(LANES)) {
+            *s = part.iter().fold(0.0, |a, &x| a + x);
+        }
+    }
+}
+
+/// The value sums of head dimensions `d..d + D` for a block of `R` query rows: for each output
+/// `o = r·hd + d`, its [`LANES`] partial sums `Σ_{j ≡ l (mod LANES)} p[r][j]·v[j][d]`, keys in
+/// order, into `lanes[o·LANES..]`. `p` holds the rows' probabilities, `vt` the values
+/// transposed (`[hd, row_regs]` registers); `regs` registers make one set of partial sums.
+#[inline(always)]
+fn values<S: Simd, const R: usize, const D: usize>(
+    simd: S,
+    p: &[&[S::f32s]; R],
+    vt: &[S::f32s],
+    [d, hd, row_regs, seen_regs, regs]: [usize; 5],
+    lanes: &mut [f32],
+) {
+    let zero = simd.splat_f32s(0.0);
+    let mut acc = [[[zero; LANES]; D]; R];
+    for jc in (0..seen_regs).step_by(regs) {
+        for k in 0..regs {
+            let v: [S::f32s; D] = std::array::from_fn(|e| vt[(d + e) * row_regs + jc + k]);
+            for r in 0..R {
+                let pr = p[r][jc + k];
+                for e in 0..D {
+                    acc[r][e][k] = simd.mul_add_f32s(pr, v[e], acc[r][e][k]);
+                }
             }
+        }
+    }
+    for (r, sets) in acc.iter().enumerate() {
+        for (e, sums) in sets.iter().enumerate() {
+            let at = (r * hd + d + e) * LANES;
+            let (lane_regs, _) = S::as_mut_simd_f32s(&mut lanes[at..at + LANES]);
+            lane_regs.copy_from_slice(&sums[..regs]);
         }
     }
 }
@@ -738,18 +766,27 @@ pub(crate) fn block_keys(visible: &[usize], n_kp: usize) -> usize {
 }
 
 /// One row's scores → probabilities, in place: `s·scale + m` (the additive mask), `e^(s − max)`,
-/// normalised; the sum in [`LANES`] partial sums. A row that sees no key is all zeros.
+/// normalised; the sum in [`LANES`] partial sums. A row that sees no key is all zeros. The row's
+/// length is a multiple of [`LANES`] (whole [`KEY_PAD`] blocks of keys).
+///
+/// The scaled scores and their maximum are taken a register at a time: written lane by lane
+/// (`f32::max` in an array of partial maxima) the compiler kept that loop scalar, and it cost as
+/// much as the exponentials. A maximum is exact in any order; `max_f32s(v, m)` is `v` where
+/// `v > m`, else `m` (the `maxps` rule), which passes over a NaN score as `f32::max` does, and
+/// may differ from it only in the sign of a zero maximum, which changes no `e^(s − max)`.
 #[inline(always)]
-pub(crate) fn softmax(row: &mut [f32], mask: &[f32], scale: f32) {
-    let mut max = [f32::NEG_INFINITY; LANES];
-    for (chunk, m) in row.chunks_exact_mut(LANES).zip(mask.chunks_exact(LANES)) {
-        for l in 0..LANES {
-            let v = chunk[l].mul_add(scale, m[l]);
-            chunk[l] = v;
-            max[l] = max[l].max(v);
-        }
+pub(crate) fn softmax<S: Simd>(simd: S, row: &mut [f32], mask: &[f32], scale: f32) {
+    debug_assert_eq!(row.len() % LANES, 0, "whole blocks of keys");
+    let (scores, _) = S::as_mut_simd_f32s(row);
+    let (masks, _) = S::as_simd_f32s(&mask[..scores.len() * S::F32_LANES]);
+    let factor = simd.splat_f32s(scale);
+    let mut top = simd.splat_f32s(f32::NEG_INFINITY);
+    for (s, &m) in scores.iter_mut().zip(masks) {
+        let v = simd.mul_add_f32s(*s, factor, m);
+        *s = v;
+        top = simd.max_f32s(v, top);
     }
-    let max = max.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let max = simd.reduce_max_f32s(top);
     if max == f32::NEG_INFINITY {
         row.fill(0.0);
         return;
@@ -1172,7 +1209,23 @@ mod tests {
 
     #[test]
     fn every_width_gives_the_same_bits() {
-        let (heads, kv_heads, n_q, n_k, hd) = (4, 2, 23, 45, 12);
+        // 12 head dimensions run as blocks of four at 16 lanes, 7 as one block and three alone.
+        for hd in [12, 7] {
+            widths_agree(hd);
+        }
+        let gate = values(1000, 7);
+        let up = values(1000, 4);
+        let plain: Vec<f32> = gate
+            .iter()
+            .zip(&up)
+            .map(|(&g, &u)| g / (1.0 + exp(-g)) * u)
+            .collect();
+        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&swiglu(&gate, &up)), bits(&plain));
+    }
+
+    fn widths_agree(hd: usize) {
+        let (heads, kv_heads, n_q, n_k) = (4, 2, 23, 45);
         let q = values(heads * n_q * hd, 4);
         let k = values(kv_heads * n_k * hd, 5);
         let v = values(kv_heads * n_k * hd, 6);
@@ -1196,16 +1249,104 @@ mod tests {
         for width in [Width::Widest, Width::Avx2] {
             let mut probs = vec![1.0; 3];
             let out = attention_on(&input, &mut probs, width, Keys::All);
-            assert_eq!(bits(&out), bits(&base_out), "{width:?}");
-            assert_eq!(bits(&probs), bits(&base_probs), "{width:?}");
+            assert_eq!(bits(&out), bits(&base_out), "{width:?}, hd {hd}");
+            assert_eq!(bits(&probs), bits(&base_probs), "{width:?}, hd {hd}");
         }
-        let gate = values(1000, 7);
-        let plain: Vec<f32> = gate
-            .iter()
-            .zip(&q)
-            .map(|(&g, &u)| g / (1.0 + exp(-g)) * u)
-            .collect();
-        assert_eq!(bits(&swiglu(&gate, &q[..1000])), bits(&plain));
+    }
+
+    /// [`softmax`] as its documentation states it, one lane at a time: `f32::max` over lanes of
+    /// partial maxima, `e^(s − max)` in [`LANES`] partial sums, then one reciprocal.
+    fn softmax_by_lanes(row: &mut [f32], mask: &[f32], scale: f32) {
+        let mut max = [f32::NEG_INFINITY; LANES];
+        for (chunk, m) in row.chunks_exact_mut(LANES).zip(mask.chunks_exact(LANES)) {
+            for l in 0..LANES {
+                chunk[l] = chunk[l].mul_add(scale, m[l]);
+                max[l] = max[l].max(chunk[l]);
+            }
+        }
+        let max = max.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        if max == f32::NEG_INFINITY {
+            row.fill(0.0);
+            return;
+        }
+        let mut sum = [0.0f32; LANES];
+        for chunk in row.chunks_exact_mut(LANES) {
+            for l in 0..LANES {
+                chunk[l] = exp(chunk[l] - max);
+                sum[l] += chunk[l];
+            }
+        }
+        let inv = 1.0 / lane_sum(&sum);
+        for s in row.iter_mut() {
+            *s *= inv;
+        }
+    }
+
+    struct Softmax<'a> {
+        rows: &'a mut [f32],
+        mask: &'a [f32],
+        n: usize,
+    }
+
+    impl WithSimd for Softmax<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, simd: S) {
+            for (row, mask) in self
+                .rows
+                .chunks_exact_mut(self.n)
+                .zip(self.mask.chunks_exact(self.n))
+            {
+                softmax(simd, row, mask, 0.3);
+            }
+        }
+    }
+
+    #[test]
+    fn softmax_is_its_lane_by_lane_definition_at_every_width() {
+        let n = 64;
+        let mut scores = values(6 * n, 9);
+        let mut mask = vec![0.0f32; 6 * n];
+        // Row 1 hides its second half, row 2 everything, row 3 holds a NaN score, row 4 only
+        // zeros of both signs (a zero maximum) and negative scores, row 5 huge scores.
+        mask[n + n / 2..2 * n].fill(f32::NEG_INFINITY);
+        mask[2 * n..3 * n].fill(f32::NEG_INFINITY);
+        scores[3 * n + 5] = f32::NAN;
+        for (j, s) in scores[4 * n..5 * n].iter_mut().enumerate() {
+            *s = match j % 3 {
+                0 => 0.0,
+                1 => -0.0,
+                _ => -(j as f32),
+            };
+        }
+        for s in &mut scores[5 * n..] {
+            *s *= 1e3;
+        }
+        let mut want = scores.clone();
+        for (row, m) in want.chunks_exact_mut(n).zip(mask.chunks_exact(n)) {
+            softmax_by_lanes(row, m, 0.3);
+        }
+        for width in [Width::Widest, Width::Avx2, Width::Baseline] {
+            let mut got = scores.clone();
+            dispatch(
+                Softmax {
+                    rows: &mut got,
+                    mask: &mask,
+                    n,
+                },
+                width,
+            );
+            for (j, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()),
+                    "{width:?}, row {}, key {}: {g} against {w}",
+                    j / n,
+                    j % n
+                );
+            }
+        }
+        assert!(want[3 * n..4 * n].iter().all(|p| p.is_nan()));
+        assert!(want[2 * n..3 * n].iter().all(|&p| p == 0.0));
     }
 
     #[test]
