@@ -1254,32 +1254,26 @@ mod tests {
         }
     }
 
-    /// [`softmax`] as its documentation states it, one lane at a time: `f32::max` over lanes of
-    /// partial maxima, `e^(s − max)` in [`LANES`] partial sums, then one reciprocal.
-    fn softmax_by_lanes(row: &mut [f32], mask: &[f32], scale: f32) {
-        let mut max = [f32::NEG_INFINITY; LANES];
-        for (chunk, m) in row.chunks_exact_mut(LANES).zip(mask.chunks_exact(LANES)) {
-            for l in 0..LANES {
-                chunk[l] = chunk[l].mul_add(scale, m[l]);
-                max[l] = max[l].max(chunk[l]);
-            }
+    /// [`softmax`] as its documentation states it, one key at a time: the scaled, masked scores,
+    /// their maximum by `f32::max`, `e^(s − max)` with key `j` into partial sum `j mod LANES`,
+    /// the partial sums added in lane order, one reciprocal.
+    fn softmax_by_keys(row: &[f32], mask: &[f32], scale: f32) -> Vec<f32> {
+        let scores: Vec<f32> = row
+            .iter()
+            .zip(mask)
+            .map(|(&s, &m)| s.mul_add(scale, m))
+            .collect();
+        let top = scores.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        if top == f32::NEG_INFINITY {
+            return vec![0.0; row.len()];
         }
-        let max = max.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-        if max == f32::NEG_INFINITY {
-            row.fill(0.0);
-            return;
+        let e: Vec<f32> = scores.iter().map(|&s| exp(s - top)).collect();
+        let mut partial = [0.0f32; LANES];
+        for (j, &x) in e.iter().enumerate() {
+            partial[j % LANES] += x;
         }
-        let mut sum = [0.0f32; LANES];
-        for chunk in row.chunks_exact_mut(LANES) {
-            for l in 0..LANES {
-                chunk[l] = exp(chunk[l] - max);
-                sum[l] += chunk[l];
-            }
-        }
-        let inv = 1.0 / lane_sum(&sum);
-        for s in row.iter_mut() {
-            *s *= inv;
-        }
+        let inv = 1.0 / lane_sum(&partial);
+        e.iter().map(|&x| x * inv).collect()
     }
 
     struct Softmax<'a> {
@@ -1303,7 +1297,7 @@ mod tests {
     }
 
     #[test]
-    fn softmax_is_its_lane_by_lane_definition_at_every_width() {
+    fn softmax_is_its_key_by_key_definition_at_every_width() {
         let n = 64;
         let mut scores = values(6 * n, 9);
         let mut mask = vec![0.0f32; 6 * n];
@@ -1322,10 +1316,11 @@ mod tests {
         for s in &mut scores[5 * n..] {
             *s *= 1e3;
         }
-        let mut want = scores.clone();
-        for (row, m) in want.chunks_exact_mut(n).zip(mask.chunks_exact(n)) {
-            softmax_by_lanes(row, m, 0.3);
-        }
+        let want: Vec<f32> = scores
+            .chunks_exact(n)
+            .zip(mask.chunks_exact(n))
+            .flat_map(|(row, m)| softmax_by_keys(row, m, 0.3))
+            .collect();
         for width in [Width::Widest, Width::Avx2, Width::Baseline] {
             let mut got = scores.clone();
             dispatch(
