@@ -362,14 +362,24 @@ fn row_blocks(n_q: usize, threads: usize) -> Vec<Range<usize>> {
 /// those [`attention_into`] computes (a head's rows do not depend on which other rows it runs
 /// with), so the output and the kept rows have the same bits; the sums those of
 /// `full_attention_entropy` on the kept probabilities.
+///
+/// `sums` holds the heads' sums of every row while the tasks run, `[B, n_q, n_k]`: a buffer kept
+/// across calls (resized, never cleared; the first head overwrites every value of its rows), so
+/// a call neither allocates nor zeroes it.
 pub fn attention_with_entropy(
     input: &AttentionInput<'_>,
     probs: &mut Vec<f32>,
+    sums: &mut Vec<f32>,
 ) -> EntropyAttention {
-    entropy_on(input, probs, Width::Widest)
+    entropy_on(input, probs, sums, Width::Widest)
 }
 
-fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) -> EntropyAttention {
+fn entropy_on(
+    input: &AttentionInput<'_>,
+    probs: &mut Vec<f32>,
+    sums: &mut Vec<f32>,
+    width: Width,
+) -> EntropyAttention {
     let p = prepare(input, Keys::All);
     let (batch, heads, kv_heads, n_q, n_k, hd) = (p.batch, p.heads, p.kv_heads, p.n_q, p.n_k, p.hd);
     let (keep, group, n_kp, block, scale) = (p.keep, p.group, p.n_kp, p.block, p.scale);
@@ -377,114 +387,130 @@ fn entropy_on(input: &AttentionInput<'_>, probs: &mut Vec<f32>, width: Width) ->
     let ranges = row_blocks(n_q, rayon::current_num_threads());
     let blocks = ranges.len();
     struct Done {
-        out: Vec<f32>,
         x_ln_x: Vec<f64>,
         kept: Vec<f32>,
         kept_rows: Range<usize>,
         cpu: Duration,
     }
-    let done: Vec<Done> = on_pool(batch * blocks, |task| {
-        let (b, rows) = (task / blocks, ranges[task % blocks].clone());
-        let len = rows.len();
-        let kept_rows =
-            keep.start.max(rows.start)..keep.end.min(rows.end).max(keep.start.max(rows.start));
-        let mut out = vec![0.0f32; len * heads * hd];
-        // Without kept rows each head adds its probabilities to the sum inside the kernel
-        // (the first copies them): the same additions in the same head order. With kept rows
-        // each head's are needed on their own, so they go through `local`.
-        let fused = kept_rows.is_empty();
-        let mut local = if fused {
-            Vec::new()
-        } else {
-            vec![0.0f32; len * n_k]
-        };
-        let mut sum = vec![0.0f32; len * n_k];
-        let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
-        // Past its last visible key a row's probabilities are zero in every head (a masked
-        // score's exponential is exactly 0): the sums skip them, to the same bits.
-        let start = Instant::now();
-        let visible: Vec<usize> = rows
-            .clone()
-            .map(|i| visible_keys(&input.mask[i * n_k..(i + 1) * n_k]))
-            .collect();
-        let mut cpu = start.elapsed();
-        for h in 0..heads {
-            let bh = b * heads + h;
-            let kv = (b * kv_heads + h / group) * block;
-            let at = (bh * n_q + rows.start) * hd;
-            let head = Head {
-                q: &input.q[at..at + len * hd],
-                kt: &input.kt[kv..kv + block],
-                vt: &input.vt[kv..kv + block],
-                mask: &mask[rows.start * n_kp..rows.end * n_kp],
-                visible: None,
-                n_q: len,
-                n_k,
-                n_kp,
-                hd,
-                scale,
-                keep: 0..len,
-                probs: if fused { &mut sum } else { &mut local },
-                accumulate: fused && h > 0,
-                // The head sums start as zeros and every head's row is 0 past its last visible
-                // key: only the visible part is written and added.
-                kept_keys: fused.then_some(&visible[..]),
-            };
-            let o = dispatch(head, width);
-            for r in 0..len {
-                out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
-            }
-            if fused {
-                continue;
-            }
-            for r in kept_rows.clone() {
-                kept.extend_from_slice(&local[(r - rows.start) * n_k..][..n_k]);
-            }
-            let start = Instant::now();
-            if h == 0 {
-                sum.copy_from_slice(&local);
-            } else {
-                vectorized(
+    // Each task's rows of the output and of the head sums, in task order: the rows of a task
+    // are contiguous in both, `[B, n_q, N_H·hd]` and `[B, n_q, n_k]`.
+    size_kept(sums, batch * n_q * n_k);
+    let mut out = vec![0.0f32; batch * n_q * heads * hd];
+    let mut parts: Vec<(&mut [f32], &mut [f32])> = Vec::with_capacity(batch * blocks);
+    let (mut out_rest, mut sums_rest) = (&mut out[..], &mut sums[..]);
+    for _ in 0..batch {
+        for rows in &ranges {
+            let (o, o_rest) = std::mem::take(&mut out_rest).split_at_mut(rows.len() * heads * hd);
+            let (s, s_rest) = std::mem::take(&mut sums_rest).split_at_mut(rows.len() * n_k);
+            parts.push((o, s));
+            (out_rest, sums_rest) = (o_rest, s_rest);
+        }
+    }
+    let done: Vec<Done> = {
+        use rayon::prelude::*;
+        parts
+            .into_par_iter()
+            .enumerate()
+            .map(|(task, (out, sum))| {
+                let (b, rows) = (task / blocks, ranges[task % blocks].clone());
+                let len = rows.len();
+                let kept_rows = keep.start.max(rows.start)
+                    ..keep.end.min(rows.end).max(keep.start.max(rows.start));
+                // Without kept rows each head adds its probabilities to the sum inside the kernel
+                // (the first copies them): the same additions in the same head order. With kept rows
+                // each head's are needed on their own, so they go through `local`.
+                let fused = kept_rows.is_empty();
+                let mut local = if fused {
+                    Vec::new()
+                } else {
+                    vec![0.0f32; len * n_k]
+                };
+                let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
+                // Past its last visible key a row's probabilities are zero in every head (a masked
+                // score's exponential is exactly 0): the sums skip them, to the same bits.
+                let start = Instant::now();
+                let visible: Vec<usize> = rows
+                    .clone()
+                    .map(|i| visible_keys(&input.mask[i * n_k..(i + 1) * n_k]))
+                    .collect();
+                let mut cpu = start.elapsed();
+                for h in 0..heads {
+                    let bh = b * heads + h;
+                    let kv = (b * kv_heads + h / group) * block;
+                    let at = (bh * n_q + rows.start) * hd;
+                    let head = Head {
+                        q: &input.q[at..at + len * hd],
+                        kt: &input.kt[kv..kv + block],
+                        vt: &input.vt[kv..kv + block],
+                        mask: &mask[rows.start * n_kp..rows.end * n_kp],
+                        visible: None,
+                        n_q: len,
+                        n_k,
+                        n_kp,
+                        hd,
+                        scale,
+                        keep: 0..len,
+                        probs: if fused { &mut *sum } else { &mut local },
+                        accumulate: fused && h > 0,
+                        // The first head writes its rows whole, zeros included (`sum` holds whatever
+                        // the last call left). Every head's row is 0 past its last visible key, so the
+                        // others add only the visible part.
+                        kept_keys: (fused && h > 0).then_some(&visible[..]),
+                    };
+                    let o = dispatch(head, width);
+                    for r in 0..len {
+                        out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
+                    }
+                    if fused {
+                        continue;
+                    }
+                    for r in kept_rows.clone() {
+                        kept.extend_from_slice(&local[(r - rows.start) * n_k..][..n_k]);
+                    }
+                    let start = Instant::now();
+                    if h == 0 {
+                        sum.copy_from_slice(&local);
+                    } else {
+                        vectorized(
+                            #[inline(always)]
+                            || {
+                                let rows = sum.chunks_exact_mut(n_k).zip(local.chunks_exact(n_k));
+                                for ((sum, local), &seen) in rows.zip(&visible) {
+                                    for (s, &p) in sum[..seen].iter_mut().zip(&local[..seen]) {
+                                        *s += p;
+                                    }
+                                }
+                            },
+                        );
+                    }
+                    cpu += start.elapsed();
+                }
+                let start = Instant::now();
+                let x_ln_x = vectorized(
                     #[inline(always)]
                     || {
-                        let rows = sum.chunks_exact_mut(n_k).zip(local.chunks_exact(n_k));
-                        for ((sum, local), &seen) in rows.zip(&visible) {
-                            for (s, &p) in sum[..seen].iter_mut().zip(&local[..seen]) {
-                                *s += p;
-                            }
+                        let mut row_sums = Vec::with_capacity(len);
+                        for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
+                            row_sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
                         }
+                        row_sums
                     },
                 );
-            }
-            cpu += start.elapsed();
-        }
-        let start = Instant::now();
-        let x_ln_x = vectorized(
-            #[inline(always)]
-            || {
-                let mut sums = Vec::with_capacity(len);
-                for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
-                    sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
+                cpu += start.elapsed();
+                Done {
+                    x_ln_x,
+                    kept,
+                    kept_rows,
+                    cpu,
                 }
-                sums
-            },
-        );
-        cpu += start.elapsed();
-        Done {
-            out,
-            x_ln_x,
-            kept,
-            kept_rows,
-            cpu,
-        }
-    });
+            })
+            .collect()
+    };
     size_kept(probs, batch * heads * keep.len() * n_k);
-    let mut out = Vec::with_capacity(batch * n_q * heads * hd);
     let mut mean_x_ln_x = Vec::with_capacity(batch * n_q);
     let mut entropy_cpu = Duration::ZERO;
     for (task, d) in done.into_iter().enumerate() {
         let b = task / blocks;
-        out.extend_from_slice(&d.out);
         mean_x_ln_x.extend_from_slice(&d.x_ln_x);
         entropy_cpu += d.cpu;
         let n = d.kept_rows.len();
@@ -1481,15 +1507,19 @@ mod tests {
             Width::Baseline,
             Keys::All,
         );
+        // The head-sum buffer is kept across calls and never cleared: NaN left in it anywhere
+        // a call does not overwrite would reach the sums.
+        let mut scratch = vec![f32::NAN; batch * n_q * n_k + 5];
         for width in [Width::Widest, Width::Avx2, Width::Baseline] {
             let mut kept = vec![7.0; 5];
-            let got = entropy_on(&input(Some(keep.clone())), &mut kept, width);
+            let got = entropy_on(&input(Some(keep.clone())), &mut kept, &mut scratch, width);
             assert_eq!(bits(&got.out), bits(&out), "{width:?}");
             assert_eq!(bits(&kept), bits(&kept_want), "{width:?}");
             let sums: Vec<u64> = got.mean_x_ln_x.iter().map(|x| x.to_bits()).collect();
             assert_eq!(sums, want, "{width:?}");
             // No kept rows: the heads add into the sums inside the kernel.
-            let fused = entropy_on(&input(None), &mut Vec::new(), width);
+            scratch.fill(f32::NAN);
+            let fused = entropy_on(&input(None), &mut Vec::new(), &mut scratch, width);
             assert_eq!(bits(&fused.out), bits(&out), "{width:?}, fused");
             let sums: Vec<u64> = fused.mean_x_ln_x.iter().map(|x| x.to_bits()).collect();
             assert_eq!(sums, want, "{width:?}, fused");

@@ -41,6 +41,9 @@ pub struct KvStorage {
     /// The captured rows' probabilities of the layer being run, reused from layer to layer and
     /// step to step.
     probs: Vec<f32>,
+    /// The head sums of VLA-Cache's entropy kernel, reused the same way
+    /// ([`kernels::attention_with_entropy`]).
+    sums: Vec<f32>,
 }
 
 /// The cache a planned forward reads and writes: bookkeeping from `tvcache-cache`, buffers here.
@@ -146,6 +149,7 @@ impl Llama {
             columns: (0, 0),
             visual: visual_tokens,
             probs: Vec::new(),
+            sums: Vec::new(),
         };
         Ok(CacheStore::new(layout, storage, max_age)?)
     }
@@ -298,7 +302,8 @@ impl Llama {
                 keep: keep.clone(),
             };
             let (attn, row_sums) = if request.full_entropy {
-                let got = kernels::attention_with_entropy(&input, &mut storage.probs);
+                let got =
+                    kernels::attention_with_entropy(&input, &mut storage.probs, &mut storage.sums);
                 // The kernel's head averaging and sums, as wall time: their CPU time over the
                 // threads that shared them.
                 let threads = rayon::current_num_threads().max(1) as u32;
