@@ -406,104 +406,105 @@ fn entropy_on(
             (out_rest, sums_rest) = (o_rest, s_rest);
         }
     }
+    let run = |task: usize, out: &mut [f32], sum: &mut [f32]| {
+        let (b, rows) = (task / blocks, ranges[task % blocks].clone());
+        let len = rows.len();
+        let kept_rows =
+            keep.start.max(rows.start)..keep.end.min(rows.end).max(keep.start.max(rows.start));
+        // Without kept rows each head adds its probabilities to the sum inside the kernel
+        // (the first copies them): the same additions in the same head order. With kept rows
+        // each head's are needed on their own, so they go through `local`.
+        let fused = kept_rows.is_empty();
+        let mut local = if fused {
+            Vec::new()
+        } else {
+            vec![0.0f32; len * n_k]
+        };
+        let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
+        // Past its last visible key a row's probabilities are zero in every head (a masked
+        // score's exponential is exactly 0): the sums skip them, to the same bits.
+        let start = Instant::now();
+        let visible: Vec<usize> = rows
+            .clone()
+            .map(|i| visible_keys(&input.mask[i * n_k..(i + 1) * n_k]))
+            .collect();
+        let mut cpu = start.elapsed();
+        for h in 0..heads {
+            let bh = b * heads + h;
+            let kv = (b * kv_heads + h / group) * block;
+            let at = (bh * n_q + rows.start) * hd;
+            let head = Head {
+                q: &input.q[at..at + len * hd],
+                kt: &input.kt[kv..kv + block],
+                vt: &input.vt[kv..kv + block],
+                mask: &mask[rows.start * n_kp..rows.end * n_kp],
+                visible: None,
+                n_q: len,
+                n_k,
+                n_kp,
+                hd,
+                scale,
+                keep: 0..len,
+                probs: if fused { &mut *sum } else { &mut local },
+                accumulate: fused && h > 0,
+                // The first head writes its rows whole, zeros included (`sum` holds whatever
+                // the last call left). Every head's row is 0 past its last visible key, so the
+                // others add only the visible part.
+                kept_keys: (fused && h > 0).then_some(&visible[..]),
+            };
+            let o = dispatch(head, width);
+            for r in 0..len {
+                out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
+            }
+            if fused {
+                continue;
+            }
+            for r in kept_rows.clone() {
+                kept.extend_from_slice(&local[(r - rows.start) * n_k..][..n_k]);
+            }
+            let start = Instant::now();
+            if h == 0 {
+                sum.copy_from_slice(&local);
+            } else {
+                vectorized(
+                    #[inline(always)]
+                    || {
+                        let rows = sum.chunks_exact_mut(n_k).zip(local.chunks_exact(n_k));
+                        for ((sum, local), &seen) in rows.zip(&visible) {
+                            for (s, &p) in sum[..seen].iter_mut().zip(&local[..seen]) {
+                                *s += p;
+                            }
+                        }
+                    },
+                );
+            }
+            cpu += start.elapsed();
+        }
+        let start = Instant::now();
+        let x_ln_x = vectorized(
+            #[inline(always)]
+            || {
+                let mut row_sums = Vec::with_capacity(len);
+                for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
+                    row_sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
+                }
+                row_sums
+            },
+        );
+        cpu += start.elapsed();
+        Done {
+            x_ln_x,
+            kept,
+            kept_rows,
+            cpu,
+        }
+    };
     let done: Vec<Done> = {
         use rayon::prelude::*;
         parts
             .into_par_iter()
             .enumerate()
-            .map(|(task, (out, sum))| {
-                let (b, rows) = (task / blocks, ranges[task % blocks].clone());
-                let len = rows.len();
-                let kept_rows = keep.start.max(rows.start)
-                    ..keep.end.min(rows.end).max(keep.start.max(rows.start));
-                // Without kept rows each head adds its probabilities to the sum inside the kernel
-                // (the first copies them): the same additions in the same head order. With kept rows
-                // each head's are needed on their own, so they go through `local`.
-                let fused = kept_rows.is_empty();
-                let mut local = if fused {
-                    Vec::new()
-                } else {
-                    vec![0.0f32; len * n_k]
-                };
-                let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
-                // Past its last visible key a row's probabilities are zero in every head (a masked
-                // score's exponential is exactly 0): the sums skip them, to the same bits.
-                let start = Instant::now();
-                let visible: Vec<usize> = rows
-                    .clone()
-                    .map(|i| visible_keys(&input.mask[i * n_k..(i + 1) * n_k]))
-                    .collect();
-                let mut cpu = start.elapsed();
-                for h in 0..heads {
-                    let bh = b * heads + h;
-                    let kv = (b * kv_heads + h / group) * block;
-                    let at = (bh * n_q + rows.start) * hd;
-                    let head = Head {
-                        q: &input.q[at..at + len * hd],
-                        kt: &input.kt[kv..kv + block],
-                        vt: &input.vt[kv..kv + block],
-                        mask: &mask[rows.start * n_kp..rows.end * n_kp],
-                        visible: None,
-                        n_q: len,
-                        n_k,
-                        n_kp,
-                        hd,
-                        scale,
-                        keep: 0..len,
-                        probs: if fused { &mut *sum } else { &mut local },
-                        accumulate: fused && h > 0,
-                        // The first head writes its rows whole, zeros included (`sum` holds whatever
-                        // the last call left). Every head's row is 0 past its last visible key, so the
-                        // others add only the visible part.
-                        kept_keys: (fused && h > 0).then_some(&visible[..]),
-                    };
-                    let o = dispatch(head, width);
-                    for r in 0..len {
-                        out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
-                    }
-                    if fused {
-                        continue;
-                    }
-                    for r in kept_rows.clone() {
-                        kept.extend_from_slice(&local[(r - rows.start) * n_k..][..n_k]);
-                    }
-                    let start = Instant::now();
-                    if h == 0 {
-                        sum.copy_from_slice(&local);
-                    } else {
-                        vectorized(
-                            #[inline(always)]
-                            || {
-                                let rows = sum.chunks_exact_mut(n_k).zip(local.chunks_exact(n_k));
-                                for ((sum, local), &seen) in rows.zip(&visible) {
-                                    for (s, &p) in sum[..seen].iter_mut().zip(&local[..seen]) {
-                                        *s += p;
-                                    }
-                                }
-                            },
-                        );
-                    }
-                    cpu += start.elapsed();
-                }
-                let start = Instant::now();
-                let x_ln_x = vectorized(
-                    #[inline(always)]
-                    || {
-                        let mut row_sums = Vec::with_capacity(len);
-                        for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
-                            row_sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
-                        }
-                        row_sums
-                    },
-                );
-                cpu += start.elapsed();
-                Done {
-                    x_ln_x,
-                    kept,
-                    kept_rows,
-                    cpu,
-                }
-            })
+            .map(|(task, (out, sum))| run(task, out, sum))
             .collect()
     };
     size_kept(probs, batch * heads * keep.len() * n_k);
