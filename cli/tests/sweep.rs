@@ -140,16 +140,28 @@ fn without_paired_timing_the_figures_are_the_same_and_no_pairing_is_claimed() {
             .unwrap();
     let steps = cell["episodes"][0]["steps"].as_array().unwrap();
     assert!(!steps.is_empty());
+    // Nor against the capture-free run of its plan.
     assert!(
-        steps.iter().all(|s| s["vanilla_ms"].is_null()),
+        steps
+            .iter()
+            .all(|s| s["vanilla_ms"].is_null() && s["capture_free_ms"].is_null()),
         "{}",
         steps[0]
     );
+    assert!(cell["summary"]["timing"]["capture_ms"].is_null());
     let paired: Value = serde_json::from_str(
         &std::fs::read_to_string(baseline().join("cells/tvcache_0.5.json")).unwrap(),
     )
     .unwrap();
-    assert!(paired["episodes"][0]["steps"][0]["vanilla_ms"].is_f64());
+    let steps = paired["episodes"][0]["steps"].as_array().unwrap();
+    assert!(
+        steps
+            .iter()
+            .all(|s| s["vanilla_ms"].is_f64() && s["capture_free_ms"].is_f64()),
+        "{}",
+        steps[0]
+    );
+    assert!(paired["summary"]["timing"]["capture_ms"].is_f64());
     let timing = std::fs::read_to_string(dir.join("tables/main_timing.md")).unwrap();
     assert!(timing.contains("--no-paired-timing"), "{timing}");
     let timing = std::fs::read_to_string(baseline().join("tables/main_timing.md")).unwrap();

@@ -143,8 +143,9 @@ pub fn print(report: &Report) {
         t.routing_ms[5]
     );
     println!(
-        "capture (ms, part of the model time): mean {:.3}; peak memory {}",
+        "capture (ms, part of the model time): mean {:.3} against the same plan with nothing captured, {:.3} on the host's timers; peak memory {}",
         t.capture_ms,
+        t.capture_host_ms,
         peak_memory().unwrap_or_else(|| "not available on this system".to_owned())
     );
 }

@@ -49,9 +49,11 @@ pub struct SweepArgs {
     /// Run only shard I of N (1-based): the cells whose grid index is I − 1 modulo N.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<String>,
-    /// Do not run the full-token model beside each query to time the method against it: about
-    /// half the forwards, and timing tables without the paired "× vs vanilla" columns. Every
-    /// deterministic table is the same (what `cargo xtask reproduce --check` compares).
+    /// Do not run the full-token model beside each query to time the method against it, nor
+    /// the method's plan a second time without captures to time what they cost: about a third
+    /// of the forwards, and timing tables without the paired "× vs vanilla" and capture
+    /// columns. Every deterministic table is the same (what `cargo xtask reproduce --check`
+    /// compares).
     #[arg(long)]
     pub no_paired_timing: bool,
 }

@@ -12,8 +12,15 @@ pub struct StepRecord {
     /// Model latency (embedding, planned forward, action head), ms, without the pruning
     /// decisions made inside the step.
     pub model_ms: f64,
-    /// Of `model_ms`, the time spent assembling the attention the method reads, ms.
+    /// Of `model_ms`, the time the forward's own timers see spent assembling the attention the
+    /// method reads on the host, ms (what keeping the probabilities costs inside the kernels
+    /// is not in it).
     pub capture_ms: f64,
+    /// The model time of the same plan on the same cache state with nothing captured, timed
+    /// beside the method's forward (`tvcache_runtime::StepTimings::capture_free`), ms: so
+    /// `model_ms − capture_free_ms` is what the captures cost. `None` without paired timing.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub capture_free_ms: Option<f64>,
     /// End-to-end latency (routing + model) of the full-token model on the same query, timed
     /// right after the method's step: the paired Vanilla timing, ms (`None` where the
     /// full-token model did not run).
@@ -137,6 +144,7 @@ impl StepRecord {
             t,
             model_ms: out.timings.model.as_secs_f64() * 1e3,
             capture_ms: out.timings.capture.as_secs_f64() * 1e3,
+            capture_free_ms: out.timings.capture_free.map(|d| d.as_secs_f64() * 1e3),
             vanilla_ms: None,
             routing_ms: out.timings.routing.into(),
             flops: out.flops.total(),

@@ -31,8 +31,9 @@ pub struct Replayer {
     /// paired Vanilla latency). Off, it runs only where its actions are needed (no
     /// [`Replayer::reference`] chunks for a method other than Vanilla), and a record carries a
     /// paired latency only where it ran: for runs that check the deterministic figures only.
-    /// On by default.
-    pub paired_timing: bool,
+    /// On by default; on, the method's session also measures what its captures cost
+    /// ([`PolicySession::with_capture_cost`]). Set with [`Replayer::set_paired_timing`].
+    paired_timing: bool,
 }
 
 impl Replayer {
@@ -49,7 +50,8 @@ impl Replayer {
             executed_rows: query_every.max(1),
             ..RouterConfig::default()
         };
-        let session = PolicySession::new(Arc::clone(model), method, &config, retention)?;
+        let session = PolicySession::new(Arc::clone(model), method, &config, retention)?
+            .with_capture_cost(true);
         let reference =
             PolicySession::new(Arc::clone(model), Method::Vanilla, &config, Retention::FULL)?;
         if query_every == 0 || query_every > model.config().chunk {
@@ -66,6 +68,14 @@ impl Replayer {
             query_every,
             paired_timing: true,
         })
+    }
+
+    /// Turns the paired timing (and with it the capture cost's twin forward) on or off.
+    pub fn set_paired_timing(&mut self, on: bool) {
+        if on != self.paired_timing {
+            self.paired_timing = on;
+            self.session.set_capture_cost(on);
+        }
     }
 
     /// The full-token model's chunk at every query of `ep`, on the reference session;

@@ -68,7 +68,7 @@ pub struct Session {
     /// Per episode, the expert action ranges of its task.
     ranges: Vec<Vec<f64>>,
     /// Whether the full-token model runs beside the method at every query for the paired
-    /// Vanilla timing ([`Replayer::paired_timing`]); on unless a sweep turns it off.
+    /// Vanilla timing and the capture cost ([`Replayer::set_paired_timing`]); on unless a sweep turns it off.
     pub paired_timing: bool,
 }
 
@@ -154,7 +154,7 @@ impl Session {
             self.rule.clone(),
             self.config.query_every,
         )?;
-        replayer.paired_timing = self.paired_timing;
+        replayer.set_paired_timing(self.paired_timing);
         Ok(replayer)
     }
 

@@ -80,10 +80,19 @@ pub struct Timing {
     /// Model-only latency: mean, p50, p95.
     #[serde(deserialize_with = "numbers")]
     pub model_ms: [f64; 3],
-    /// Of the model latency, the mean time spent assembling the attention the method reads
-    /// (absent from results written before it was measured: NaN).
+    /// What the captures the method reads cost, mean per query: its model latency less that
+    /// of the same plan with nothing captured, timed beside it (`StepRecord::capture_free_ms`;
+    /// NaN where some query has none, and in results written before it was measured).
     #[serde(default = "not_measured", deserialize_with = "number")]
     pub capture_ms: f64,
+    /// The 95 % bootstrap interval of `capture_ms` over the measured queries ([`interval`];
+    /// NaN where `capture_ms` is).
+    #[serde(default = "no_interval", deserialize_with = "numbers")]
+    pub capture_ci_ms: [f64; 2],
+    /// Of the model latency, the mean time the forward's own timers see spent assembling the
+    /// attention on the host (`StepRecord::capture_ms`; NaN in results written before it).
+    #[serde(default = "not_measured", deserialize_with = "number")]
+    pub capture_host_ms: f64,
     /// Control frequency 1 / mean end-to-end latency, Hz.
     #[serde(deserialize_with = "number")]
     pub control_hz: f64,
@@ -198,7 +207,11 @@ pub fn timing(episodes: &[EpisodeRecord]) -> Timing {
         .map(|s| s.model_ms + s.routing_ms.total)
         .collect();
     let model: Vec<f64> = steps.iter().map(|s| s.model_ms).collect();
-    let capture: Vec<f64> = steps.iter().map(|s| s.capture_ms).collect();
+    let capture: Option<Vec<f64>> = steps
+        .iter()
+        .map(|s| s.capture_free_ms.map(|free| s.model_ms - free))
+        .collect();
+    let host: Vec<f64> = steps.iter().map(|s| s.capture_ms).collect();
     let three = |v: &[f64]| -> [f64; 3] {
         [
             mean(v).unwrap_or(f64::NAN),
@@ -222,7 +235,9 @@ pub fn timing(episodes: &[EpisodeRecord]) -> Timing {
         measured: steps.len(),
         latency_ms: latency,
         model_ms: three(&model),
-        capture_ms: mean(&capture).unwrap_or(f64::NAN),
+        capture_ms: capture.as_ref().and_then(|c| mean(c)).unwrap_or(f64::NAN),
+        capture_ci_ms: capture.map_or([f64::NAN; 2], |c| interval(&[&c])),
+        capture_host_ms: mean(&host).unwrap_or(f64::NAN),
         control_hz: 1e3 / latency[0],
         vanilla_ms: paired.and_then(|v| mean(&v)).unwrap_or(f64::NAN),
         routing_ms: routing,
@@ -261,6 +276,7 @@ mod tests {
             t: 0,
             model_ms: 1.0,
             capture_ms: 0.0,
+            capture_free_ms: None,
             vanilla_ms: Some(2.0),
             routing_ms: RoutingMs::default(),
             flops: 2_000_000_000,
@@ -344,5 +360,37 @@ mod tests {
         assert_eq!((t.vanilla_ms, t.latency_ms[0]), (4.0, 1.0));
         steps[WARMUP_QUERIES].vanilla_ms = None;
         assert!(timing(&[episode(steps)]).vanilla_ms.is_nan());
+    }
+
+    /// The capture is the method's model latency less the capture-free twin's, query by query,
+    /// averaged; the host's own timers are kept beside it. A query without a twin leaves it
+    /// unmeasured.
+    #[test]
+    fn capture_cost_by_hand() {
+        let mut steps: Vec<StepRecord> = (0..WARMUP_QUERIES + 2)
+            .map(|_| step(1, 1, vec![]))
+            .collect();
+        // The warm-up's queries are not counted, whatever they hold.
+        steps[0].capture_free_ms = Some(100.0);
+        (
+            steps[WARMUP_QUERIES].model_ms,
+            steps[WARMUP_QUERIES + 1].model_ms,
+        ) = (5.0, 4.0);
+        steps[WARMUP_QUERIES].capture_free_ms = Some(4.5);
+        steps[WARMUP_QUERIES + 1].capture_free_ms = Some(4.25);
+        (
+            steps[WARMUP_QUERIES].capture_ms,
+            steps[WARMUP_QUERIES + 1].capture_ms,
+        ) = (0.25, 0.0);
+        let t = timing(&[episode(steps.clone())]);
+        // (0.5 − 0.25) / 2: a twin that ran slower counts against the mean.
+        assert_eq!((t.capture_ms, t.capture_host_ms), (0.125, 0.125));
+        // Resampling the two differences, 0.5 and −0.25: every replicate mean is one of
+        // −0.25, 0.125, 0.5, and both ends are reached.
+        assert_eq!(t.capture_ci_ms, [-0.25, 0.5]);
+        steps[WARMUP_QUERIES + 1].capture_free_ms = None;
+        let t = timing(&[episode(steps)]);
+        assert!(t.capture_ms.is_nan() && t.capture_host_ms == 0.125);
+        assert!(t.capture_ci_ms.iter().all(|v| v.is_nan()));
     }
 }

@@ -402,7 +402,7 @@ fn main_timing(entries: &[&Entry]) -> Table {
         "Control (Hz)",
         "× vs vanilla (Hz)",
         "Routing (ms)",
-        "Capture (ms)",
+        "Capture (ms) [95 % CI]",
         "Capture (% of vanilla)",
     ]
     .map(String::from)
@@ -427,14 +427,14 @@ fn main_timing(entries: &[&Entry]) -> Table {
             r.push(num(t.control_hz, 2));
             r.push(vanilla.map_or_else(String::new, |v| ratio(v, t.latency_ms[0])));
             r.push(num(t.routing_ms[5], 3));
-            r.push(num(t.capture_ms, 3));
+            r.push(with_ci(t.capture_ms, t.capture_ci_ms, 3));
             r.push(vanilla.map_or_else(String::new, |v| num(100.0 * t.capture_ms / v, 1)));
             r
         })
         .collect();
     let mut notes = vec![
         format!(
-            "Latency: end-to-end (routing + model) per query, mean over the queries after the first {WARMUP_QUERIES}, with p50 and p95. × vs vanilla is paired: the full-token model runs on every query beside the method, in the same run, the two taking turns at going first, and × = its mean latency on those queries / the method's (so a slow stretch of a shared machine falls on both; Vanilla's own row shows how close two identical forwards come). Control (Hz) = 1000 / mean latency; × = the same ratio. Capture: of the model time, what assembling the attention the method reads costs (the per-head block, head means or VLA-Cache's full entropy, from the probabilities the attention kernel keeps for those rows), mean per query and as a share of the paired Vanilla latency."
+            "Latency: end-to-end (routing + model) per query, mean over the queries after the first {WARMUP_QUERIES}, with p50 and p95. × vs vanilla is paired: the full-token model runs on every query beside the method, in the same run, the two taking turns at going first, and × = its mean latency on those queries / the method's (so a slow stretch of a shared machine falls on both; Vanilla's own row shows how close two identical forwards come). Control (Hz) = 1000 / mean latency; × = the same ratio. Capture: of the model time, what obtaining the attention the method reads costs (the per-head block, head means or VLA-Cache's full entropy; kept by the attention kernels, assembled on the host), kernels included: at every query the same plan runs a second time on a copy of the cache with nothing captured and nothing decided, and the capture is the method's model latency less that one's, mean per query with its 95 % bootstrap interval over the queries, and as a share of the paired Vanilla latency. The two take turns at going first for Vanilla and the caching methods; a pruning baseline's plan is known only after its forward, so its capture-free run always goes second. A difference of two timings: a few hundredths of a ms either side of 0 is the noise (Vanilla, which captures nothing, shows it)."
         ),
         "Measured on one machine, one run: not checked by `cargo xtask reproduce --check`."
             .to_owned(),
@@ -663,6 +663,8 @@ mod tests {
                     latency_ms: [ms; 3],
                     model_ms: [ms; 3],
                     capture_ms: 0.0,
+                    capture_ci_ms: [f64::NAN; 2],
+                    capture_host_ms: 0.0,
                     control_hz: 1e3 / ms,
                     vanilla_ms: f64::NAN,
                     routing_ms: [0.0; 6],

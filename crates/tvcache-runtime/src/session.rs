@@ -3,7 +3,7 @@ use std::time::{Duration, Instant};
 
 use tvcache_methods::{Method, PreviousStep, Router, RouterConfig, RoutingStats, RoutingTimings};
 use tvcache_model::flops::FlopCount;
-use tvcache_model::{KvCache, Vla};
+use tvcache_model::{KvCache, NoProbe, Vla};
 use tvcache_types::{Capture, CaptureRequest, Frame, Plan, Retention};
 
 use crate::probe::StepProbe;
@@ -28,6 +28,20 @@ pub struct PolicySession {
     capture: Option<Capture>,
     /// The last instruction and its prompt ids.
     prompt: Option<(String, Vec<usize>)>,
+    /// With [`PolicySession::with_capture_cost`]: a second cache in the same state as `cache`,
+    /// on which the same plan runs again with nothing captured.
+    twin: Option<KvCache>,
+    /// Steps since the episode began, which decide which of the two forwards goes first.
+    turns: usize,
+}
+
+/// What a capture-free twin forward ran and gave.
+struct Twin {
+    /// Its model time.
+    model: Duration,
+    /// The plan as executed (the cache's refusals applied).
+    plan: Plan,
+    actions: Vec<Vec<f32>>,
 }
 
 impl PolicySession {
@@ -56,7 +70,30 @@ impl PolicySession {
             previous: Vec::new(),
             capture: None,
             prompt: None,
+            twin: None,
+            turns: 0,
         })
+    }
+
+    /// Also measures what the captures cost ([`StepTimings::capture_free`]): every step that
+    /// runs a forward runs it twice, the method's (timed as `model`) and the same plan's on a
+    /// second cache in the same state with nothing captured and nothing decided (timed as
+    /// `capture_free`). The two take turns at going first where the plan is known before the
+    /// forward (Vanilla and the caching methods); a pruning baseline's plan is only known after
+    /// its forward has decided, so its twin always runs second. The twin ends in the state the
+    /// method's forward left (the same plan on the same cache), so the actions, the cache and
+    /// everything the next step reads are those of a session without it. Each step checks it:
+    /// the twin's plan and actions must be the method's, bit for bit, or the step carries no
+    /// `capture_free` (and the twin is copied from the cache again).
+    pub fn with_capture_cost(mut self, on: bool) -> Self {
+        self.set_capture_cost(on);
+        self
+    }
+
+    /// Turns [`PolicySession::with_capture_cost`] on or off from the next step on.
+    pub fn set_capture_cost(&mut self, on: bool) {
+        self.twin = on.then(|| self.cache.clone());
+        self.turns = 0;
     }
 
     /// Also captures `extra` at every layer of every step (readable with
@@ -86,6 +123,10 @@ impl PolicySession {
     /// again, so the next step computes everything.
     pub fn reset(&mut self) {
         self.cache.reset();
+        if let Some(twin) = &mut self.twin {
+            twin.reset();
+        }
+        self.turns = 0;
         self.router.reset();
         self.previous.clear();
         self.capture = None;
@@ -120,16 +161,29 @@ impl PolicySession {
             let ids = self.model.encode(obs.instruction);
             self.prompt = Some((obs.instruction.to_owned(), ids));
         }
+        // A copy (a few ids), so that the twin forward may borrow the session.
         let prompt = self
             .prompt
             .as_ref()
-            .map_or(&[][..], |(_, ids)| ids.as_slice());
+            .map_or_else(Vec::new, |(_, ids)| ids.clone());
         let input = tvcache_model::Observation {
             frames: obs.frames,
-            prompt,
+            prompt: &prompt,
             proprio: obs.proprio,
         };
         let mut plan = routed.plan;
+        // The twin goes first every other pair of steps, where the plan is known before the
+        // forward: with a caller that alternates another forward before and after the step
+        // (the replay's paired Vanilla), the four orders then come in turn.
+        let twin_first = self.twin.is_some()
+            && (self.turns / 2) % 2 == 1
+            && self.router.method().pruning().is_none();
+        self.turns += 1;
+        let first = if twin_first {
+            Some(self.twin_forward(&input, plan.clone())?)
+        } else {
+            None
+        };
         let mut capture = self.capture.take().unwrap_or_default();
         capture.clear();
         let mut probe = StepProbe {
@@ -157,6 +211,22 @@ impl PolicySession {
             self.reset();
             return Err(e.into());
         }
+        let mut capture_free = None;
+        if self.twin.is_some() {
+            let twin = match first {
+                Some(twin) => twin,
+                None => self.twin_forward(&input, plan.clone())?,
+            };
+            // The same plan on the same state gives the same bits: then the twin did the
+            // method's work, less the captures, and holds the state the step left. Otherwise
+            // (not expected) nothing is measured for this step and the twin is made equal to
+            // the cache again.
+            if twin.plan == plan && twin.actions == out.actions {
+                capture_free = Some(twin.model);
+            } else {
+                self.twin = Some(self.cache.clone());
+            }
+        }
         self.keep_frames(obs.frames);
         self.capture = Some(capture);
         let mut routing = routed.timings;
@@ -169,6 +239,7 @@ impl PolicySession {
             timings: StepTimings {
                 model: elapsed.saturating_sub(decisions),
                 capture: out.planned.capture,
+                capture_free,
                 routing,
             },
             forced: out.planned.enforced.forced(),
@@ -201,11 +272,36 @@ impl PolicySession {
             timings: StepTimings {
                 model: Duration::ZERO,
                 capture: Duration::ZERO,
+                capture_free: self.twin.is_some().then_some(Duration::ZERO),
                 routing,
             },
             forced: 0,
             flops: FlopCount::new(layers),
         })
+    }
+
+    /// Runs `plan` on the twin cache with nothing captured and nothing decided; on error the
+    /// session starts afresh, as [`PolicySession::step`] does.
+    fn twin_forward(
+        &mut self,
+        input: &tvcache_model::Observation<'_>,
+        mut plan: Plan,
+    ) -> Result<Twin, RuntimeError> {
+        let twin = self.twin.as_mut().expect("called with a twin");
+        let start = Instant::now();
+        let out = self.model.step(input, &mut plan, twin, &mut NoProbe);
+        let model = start.elapsed();
+        match out {
+            Ok(out) => Ok(Twin {
+                model,
+                plan,
+                actions: out.actions,
+            }),
+            Err(e) => {
+                self.reset();
+                Err(e.into())
+            }
+        }
     }
 
     /// Copies this step's frames into the buffers of the previous ones, reusing their memory.

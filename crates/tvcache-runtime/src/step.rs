@@ -30,9 +30,15 @@ pub struct StepTimings {
     /// The model: embedding, planned forward and action head, less the pruning decisions made
     /// inside it.
     pub model: Duration,
-    /// Of `model`, the time spent assembling the attention the method reads (see
-    /// `tvcache_model::PlannedOutput::capture`); zero for a method that reads none.
+    /// Of `model`, the time the forward's own timers see spent assembling the attention the
+    /// method reads on the host (`tvcache_model::PlannedOutput::capture`); zero for a method
+    /// that reads none. What keeping the probabilities costs inside the attention kernels is
+    /// not in it: `model − capture_free` is the whole cost.
     pub capture: Duration,
+    /// With [`crate::PolicySession::with_capture_cost`]: the model time of the same plan on
+    /// the same cache state with nothing captured and nothing decided, timed beside `model`;
+    /// zero where no forward ran; `None` without it.
+    pub capture_free: Option<Duration>,
     /// Routing by component; a pruning baseline's decisions (DivPrune's before the backbone,
     /// FastV's and SparseVLM's inside the forward) count as token selection and in the total.
     pub routing: RoutingTimings,

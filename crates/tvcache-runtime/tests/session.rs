@@ -323,3 +323,53 @@ fn flashvla_acts_without_a_forward_once_two_computed_steps_agree() {
     let pruned = play(&mut session(&model, Method::FastV), &ep);
     assert!(pruned.iter().all(|r| r.flops > 0));
 }
+
+#[test]
+fn measuring_the_capture_cost_changes_nothing_and_measures_every_forward() {
+    let model = model();
+    let (a, b) = (
+        episode(5, 9, INSTRUCTIONS[0]),
+        episode(6, 7, INSTRUCTIONS[1]),
+    );
+    for method in Method::ALL {
+        let mut plain = session(&model, method);
+        let mut twinned = session(&model, method).with_capture_cost(true);
+        for ep in [&a, &b] {
+            plain.reset();
+            twinned.reset();
+            for (pixels, proprio) in ep.frames.iter().zip(&ep.proprio) {
+                let frames = [Frame::new(16, 16, pixels).expect("16·16·3 bytes")];
+                let obs = Observation {
+                    frames: &frames,
+                    instruction: ep.instruction,
+                    proprio: Some(proprio),
+                };
+                let want = plain.step(&obs).expect("valid step");
+                let got = twinned.step(&obs).expect("valid step");
+                assert_eq!(want.timings.capture_free, None, "{method}: off by default");
+                // Present at every step: the twin ran the method's plan and gave its actions
+                // bit for bit, whichever went first (a twin out of step with the cache would
+                // not).
+                let free = got.timings.capture_free;
+                assert!(free.is_some(), "{method}: the twin did other work");
+                if want.flops.total() == 0 {
+                    assert_eq!(
+                        free,
+                        Some(std::time::Duration::ZERO),
+                        "{method}: no forward"
+                    );
+                }
+                assert_eq!(Record::from(got), Record::from(want), "{method}");
+            }
+        }
+        twinned.set_capture_cost(false);
+        let frames = [Frame::new(16, 16, &a.frames[0]).expect("16·16·3 bytes")];
+        let obs = Observation {
+            frames: &frames,
+            instruction: a.instruction,
+            proprio: Some(&a.proprio[0]),
+        };
+        let off = twinned.step(&obs).expect("valid step");
+        assert_eq!(off.timings.capture_free, None, "{method}: turned off");
+    }
+}
