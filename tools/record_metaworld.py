@@ -74,6 +74,14 @@ per camera from its orientation at reset: image-up with a negative world z).
 as they are. The default ``corner4`` is the closest fixed view that shows the
 gripper and the task objects of every MT10 task.
 
+``workspace`` is not one of the env's cameras but a free MuJoCo camera defined
+here (FREE_CAMERAS: looking at x -0.05, y 0.72, z 0.12 from 0.95 m, azimuth
+120 degrees, elevation -35 degrees). It frames the region the six tasks of the
+32-layer policy's data work in (the pucks' and goals' start ranges, the button,
+the door's handle and its swing, the drawer) closer than ``corner4``: the puck
+of push and pick-place covers about 10 x 12 px of the 224 x 224 frame, against
+about 6 x 8 in ``corner4``. It renders upright.
+
 Start and action noise (both off by default). ``--start-noise M`` moves the
 hand's start by a uniform offset of up to M metres per axis (clipped to the
 mocap range) before the env's reset; ``--action-noise SIGMA`` executes the
@@ -120,6 +128,13 @@ INSTRUCTIONS = {
     "window-close-v3": "slide the window closed",
 }
 MT10 = list(INSTRUCTIONS)
+
+# Free cameras by name: MuJoCo's mjvCamera (type FREE) fields. Our choice, see the
+# header ("Cameras").
+FREE_CAMERAS = {
+    "workspace": {"lookat": (-0.05, 0.72, 0.12), "distance": 0.95, "azimuth": 120.0,
+                  "elevation": -35.0},
+}
 
 
 def choose_gl_backend() -> str:
@@ -268,17 +283,20 @@ def make_env(task: str, seed: int, cameras: list[str]):
                  f"timestep {env.model.opt.timestep:g}), the tool assumes {CONTROL_HZ} Hz")
     names = [env.model.camera(i).name for i in range(env.model.ncam)]
     for cam in cameras:
-        if cam not in names:
+        if cam not in names and cam not in FREE_CAMERAS:
             sys.exit(f"error: --camera: {cam!r} is not a camera of {task}; "
-                     f"it has {', '.join(names)}")
+                     f"it has {', '.join(names + list(FREE_CAMERAS))}")
     return env
 
 
 def upside_down(env, cam: str) -> bool:
     """Whether camera cam renders upside down: its image-up axis points down in the world.
 
-    Decided after env.reset(), from the camera's orientation then.
+    Decided after env.reset(), from the camera's orientation then. A free camera
+    (FREE_CAMERAS) renders upright.
     """
+    if cam in FREE_CAMERAS:
+        return False
     return bool(env.data.cam_xmat[env.model.camera(cam).id].reshape(3, 3)[2, 1] < 0)
 
 
@@ -286,7 +304,19 @@ def render_camera(renderer, env, cam: str, flip: bool):
     """The current RGB frame (uint8 [H, W, 3]) of camera cam, turned by 180 degrees if flip."""
     import numpy as np
 
-    renderer.update_scene(env.data, camera=cam)
+    if cam in FREE_CAMERAS:
+        import mujoco
+
+        view = mujoco.MjvCamera()
+        view.type = mujoco.mjtCamera.mjCAMERA_FREE
+        spec = FREE_CAMERAS[cam]
+        view.lookat[:] = spec["lookat"]
+        view.distance = spec["distance"]
+        view.azimuth = spec["azimuth"]
+        view.elevation = spec["elevation"]
+        renderer.update_scene(env.data, camera=view)
+    else:
+        renderer.update_scene(env.data, camera=cam)
     img = renderer.render()
     return np.ascontiguousarray(img[::-1, ::-1] if flip else img)
 
