@@ -41,6 +41,7 @@ struct Twin {
     model: Duration,
     /// The plan as executed (the cache's refusals applied).
     plan: Plan,
+    /// Its action chunk.
     actions: Vec<Vec<f32>>,
 }
 
