@@ -68,7 +68,8 @@ pub struct Session {
     /// Per episode, the expert action ranges of its task.
     ranges: Vec<Vec<f64>>,
     /// Whether the full-token model runs beside the method at every query for the paired
-    /// Vanilla timing and the capture cost ([`Replayer::set_paired_timing`]); on unless a sweep turns it off.
+    /// Vanilla timing and the capture cost ([`Replayer::set_paired_timing`]); on unless a
+    /// sweep turns it off.
     pub paired_timing: bool,
 }
 

@@ -499,6 +499,7 @@ fn entropy_on(
             cpu,
         }
     };
+    // The global pool, as `on_pool`, which cannot hand each task its own rows.
     let done: Vec<Done> = {
         use rayon::prelude::*;
         parts

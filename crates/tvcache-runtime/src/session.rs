@@ -45,6 +45,24 @@ struct Twin {
     actions: Vec<Vec<f32>>,
 }
 
+impl Twin {
+    /// Runs `plan` on `cache` (the twin cache) with nothing captured and nothing decided.
+    fn run(
+        model: &Vla,
+        cache: &mut KvCache,
+        input: &tvcache_model::Observation<'_>,
+        mut plan: Plan,
+    ) -> Result<Twin, tvcache_model::ModelError> {
+        let start = Instant::now();
+        let out = model.step(input, &mut plan, cache, &mut NoProbe)?;
+        Ok(Twin {
+            model: start.elapsed(),
+            plan,
+            actions: out.actions,
+        })
+    }
+}
+
 impl PolicySession {
     /// A session of `method` at `retention` on `model`, with the routing parameters of
     /// `config`. Every method, caching or pruning, is built here the same way.
@@ -162,14 +180,13 @@ impl PolicySession {
             let ids = self.model.encode(obs.instruction);
             self.prompt = Some((obs.instruction.to_owned(), ids));
         }
-        // A copy (a few ids), so that the twin forward may borrow the session.
         let prompt = self
             .prompt
             .as_ref()
-            .map_or_else(Vec::new, |(_, ids)| ids.clone());
+            .map_or(&[][..], |(_, ids)| ids.as_slice());
         let input = tvcache_model::Observation {
             frames: obs.frames,
-            prompt: &prompt,
+            prompt,
             proprio: obs.proprio,
         };
         let mut plan = routed.plan;
@@ -180,10 +197,15 @@ impl PolicySession {
             && (self.turns / 2) % 2 == 1
             && self.router.method().pruning().is_none();
         self.turns += 1;
-        let first = if twin_first {
-            Some(self.twin_forward(&input, plan.clone())?)
-        } else {
-            None
+        let first = match self.twin.as_mut().filter(|_| twin_first) {
+            Some(cache) => match Twin::run(&self.model, cache, &input, plan.clone()) {
+                Ok(twin) => Some(twin),
+                Err(e) => {
+                    self.reset();
+                    return Err(e.into());
+                }
+            },
+            None => None,
         };
         let mut capture = self.capture.take().unwrap_or_default();
         capture.clear();
@@ -213,10 +235,16 @@ impl PolicySession {
             return Err(e.into());
         }
         let mut capture_free = None;
-        if self.twin.is_some() {
+        if let Some(cache) = self.twin.as_mut() {
             let twin = match first {
                 Some(twin) => twin,
-                None => self.twin_forward(&input, plan.clone())?,
+                None => match Twin::run(&self.model, cache, &input, plan.clone()) {
+                    Ok(twin) => twin,
+                    Err(e) => {
+                        self.reset();
+                        return Err(e.into());
+                    }
+                },
             };
             // The same plan on the same state gives the same bits: then the twin did the
             // method's work, less the captures, and holds the state the step left. Otherwise
@@ -279,30 +307,6 @@ impl PolicySession {
             forced: 0,
             flops: FlopCount::new(layers),
         })
-    }
-
-    /// Runs `plan` on the twin cache with nothing captured and nothing decided; on error the
-    /// session starts afresh, as [`PolicySession::step`] does.
-    fn twin_forward(
-        &mut self,
-        input: &tvcache_model::Observation<'_>,
-        mut plan: Plan,
-    ) -> Result<Twin, RuntimeError> {
-        let twin = self.twin.as_mut().expect("called with a twin");
-        let start = Instant::now();
-        let out = self.model.step(input, &mut plan, twin, &mut NoProbe);
-        let model = start.elapsed();
-        match out {
-            Ok(out) => Ok(Twin {
-                model,
-                plan,
-                actions: out.actions,
-            }),
-            Err(e) => {
-                self.reset();
-                Err(e.into())
-            }
-        }
     }
 
     /// Copies this step's frames into the buffers of the previous ones, reusing their memory.

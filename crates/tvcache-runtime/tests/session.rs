@@ -114,7 +114,8 @@ impl From<StepOutput> for Record {
     }
 }
 
-fn play(session: &mut PolicySession, ep: &Episode) -> Vec<Record> {
+/// Every step of `ep` through `session`, as it returned them.
+fn steps(session: &mut PolicySession, ep: &Episode) -> Vec<StepOutput> {
     ep.frames
         .iter()
         .zip(&ep.proprio)
@@ -125,9 +126,13 @@ fn play(session: &mut PolicySession, ep: &Episode) -> Vec<Record> {
                 instruction: ep.instruction,
                 proprio: Some(proprio),
             };
-            session.step(&obs).expect("valid step").into()
+            session.step(&obs).expect("valid step")
         })
         .collect()
+}
+
+fn play(session: &mut PolicySession, ep: &Episode) -> Vec<Record> {
+    steps(session, ep).into_iter().map(Record::from).collect()
 }
 
 fn session(model: &Arc<Vla>, method: Method) -> PolicySession {
@@ -337,15 +342,10 @@ fn measuring_the_capture_cost_changes_nothing_and_measures_every_forward() {
         for ep in [&a, &b] {
             plain.reset();
             twinned.reset();
-            for (pixels, proprio) in ep.frames.iter().zip(&ep.proprio) {
-                let frames = [Frame::new(16, 16, pixels).expect("16·16·3 bytes")];
-                let obs = Observation {
-                    frames: &frames,
-                    instruction: ep.instruction,
-                    proprio: Some(proprio),
-                };
-                let want = plain.step(&obs).expect("valid step");
-                let got = twinned.step(&obs).expect("valid step");
+            for (want, got) in steps(&mut plain, ep)
+                .into_iter()
+                .zip(steps(&mut twinned, ep))
+            {
                 assert_eq!(want.timings.capture_free, None, "{method}: off by default");
                 // Present at every step: the twin ran the method's plan and gave its actions
                 // bit for bit, whichever went first (a twin out of step with the cache would
@@ -363,13 +363,10 @@ fn measuring_the_capture_cost_changes_nothing_and_measures_every_forward() {
             }
         }
         twinned.set_capture_cost(false);
-        let frames = [Frame::new(16, 16, &a.frames[0]).expect("16·16·3 bytes")];
-        let obs = Observation {
-            frames: &frames,
-            instruction: a.instruction,
-            proprio: Some(&a.proprio[0]),
-        };
-        let off = twinned.step(&obs).expect("valid step");
-        assert_eq!(off.timings.capture_free, None, "{method}: turned off");
+        let off = steps(&mut twinned, &a);
+        assert!(
+            off.iter().all(|s| s.timings.capture_free.is_none()),
+            "{method}: turned off"
+        );
     }
 }
