@@ -22,7 +22,9 @@ use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use pulp::{Scalar, Simd, WithSimd};
-use tvcache_types::entropy::{LANES, mean_x_ln_x_before, vectorized};
+use tvcache_types::entropy::{
+    LANES, mean_x_ln_x_before, mean_x_ln_x_of_sum_before, readable_prefix_len, vectorized,
+};
 
 /// Query rows per block: the scores of a block share every load of the keys.
 const ROWS: usize = 4;
@@ -281,9 +283,7 @@ fn attention_on(
             hd,
             scale,
             keep: keep.clone(),
-            probs,
-            accumulate: false,
-            kept_keys: None,
+            sink: Sink::Write(probs),
         };
         dispatch(head, width)
     };
@@ -330,7 +330,9 @@ pub struct EntropyAttention {
     /// Per query row, `Σ_k p̄_k ln p̄_k` of its probabilities averaged over the heads
     /// (`p̄ = (p⁰ + p¹ + …)/N_H`, the heads added in order), `[B, n_q]`.
     pub mean_x_ln_x: Vec<f64>,
-    /// CPU time spent averaging the heads and taking the sums, over every task.
+    /// CPU time spent averaging the heads and taking the sums outside the head kernels, over
+    /// every task. Where no row is kept the heads add into the sums, and the last takes them,
+    /// inside the kernel: that time is not in it.
     pub entropy_cpu: Duration,
 }
 
@@ -363,9 +365,13 @@ fn row_blocks(n_q: usize, threads: usize) -> Vec<Range<usize>> {
 /// with), so the output and the kept rows have the same bits; the sums those of
 /// `full_attention_entropy` on the kept probabilities.
 ///
-/// `sums` holds the heads' sums of every row while the tasks run, `[B, n_q, n_k]`: a buffer kept
-/// across calls (resized, never cleared; the first head overwrites every value of its rows), so
-/// a call neither allocates nor zeroes it.
+/// `sums` holds the running head sums of every row while the tasks run, `[B, n_q, n_k]`: a
+/// buffer kept across calls (resized, never cleared; the first head overwrites every value of
+/// its rows that the sums read), so a call neither allocates nor zeroes it. The last head adds
+/// its probabilities and takes the row's sums in one pass, without writing them back.
+///
+/// Its cost over [`attention_into`] on the same input: `cargo bench -p tvcache-model --bench
+/// capture`.
 pub fn attention_with_entropy(
     input: &AttentionInput<'_>,
     probs: &mut Vec<f32>,
@@ -421,6 +427,10 @@ fn entropy_on(
             vec![0.0f32; len * n_k]
         };
         let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
+        // The last head of a fused sum takes each row's `Σ p̄ ln p̄` as it adds its own
+        // probabilities (one head alone: the pass after the loop takes them).
+        let finish = fused && heads > 1;
+        let mut x_ln_x = vec![0.0f32; if finish { len } else { 0 }];
         // Past its last visible key a row's probabilities are zero in every head (a masked
         // score's exponential is exactly 0): the sums skip them, to the same bits.
         let start = Instant::now();
@@ -445,12 +455,30 @@ fn entropy_on(
                 hd,
                 scale,
                 keep: 0..len,
-                probs: if fused { &mut *sum } else { &mut local },
-                accumulate: fused && h > 0,
-                // The first head writes its rows whole, zeros included (`sum` holds whatever
-                // the last call left). Every head's row is 0 past its last visible key, so the
-                // others add only the visible part.
-                kept_keys: (fused && h > 0).then_some(&visible[..]),
+                // The first head writes each row as far as the sums read it, the zeros past its
+                // last visible key included (`sum` holds whatever the last call left). Every
+                // head's row is 0 past its last visible key, so the others add only the visible
+                // part; the last adds without writing.
+                sink: if !fused {
+                    Sink::Write(&mut local)
+                } else if h == 0 {
+                    Sink::Start {
+                        sums: &mut *sum,
+                        visible: &visible,
+                    }
+                } else if h + 1 < heads {
+                    Sink::Add {
+                        sums: &mut *sum,
+                        visible: &visible,
+                    }
+                } else {
+                    Sink::Finish {
+                        sums: &*sum,
+                        visible: &visible,
+                        count: heads as f32,
+                        x_ln_x: &mut x_ln_x,
+                    }
+                },
             };
             let o = dispatch(head, width);
             for r in 0..len {
@@ -481,16 +509,20 @@ fn entropy_on(
             cpu += start.elapsed();
         }
         let start = Instant::now();
-        let x_ln_x = vectorized(
-            #[inline(always)]
-            || {
-                let mut row_sums = Vec::with_capacity(len);
-                for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
-                    row_sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
-                }
-                row_sums
-            },
-        );
+        let x_ln_x = if finish {
+            x_ln_x.into_iter().map(f64::from).collect()
+        } else {
+            vectorized(
+                #[inline(always)]
+                || {
+                    let mut row_sums = Vec::with_capacity(len);
+                    for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
+                        row_sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
+                    }
+                    row_sums
+                },
+            )
+        };
         cpu += start.elapsed();
         Done {
             x_ln_x,
@@ -618,15 +650,38 @@ struct Head<'a> {
     hd: usize,
     scale: f32,
     keep: Range<usize>,
-    /// `[keep.len(), n_k]`: the kept rows' probabilities go here.
-    probs: &'a mut [f32],
-    /// Add the kept rows' probabilities to what `probs` holds instead of overwriting it (the
-    /// head sums of [`attention_with_entropy`]).
-    accumulate: bool,
-    /// `[n_q]`: per row, how many of its probabilities go to `probs` (the rest are exactly 0,
-    /// past the row's last visible key, and `probs` holds zeros there already); `None`: all
-    /// `n_k`.
-    kept_keys: Option<&'a [usize]>,
+    /// Where the kept rows' probabilities go.
+    sink: Sink<'a>,
+}
+
+/// Where a [`Head`] puts the probabilities of its kept rows: [`Sink::Write`], or a step of the
+/// head sums of [`attention_with_entropy`]. There `sums` is `[keep.len(), n_k]` and `visible`
+/// `[n_q]`, per row one past its last visible key: past it the row's probabilities are exactly
+/// 0 in every head.
+enum Sink<'a> {
+    /// `[keep.len(), n_k]`, every value overwritten.
+    Write(&'a mut [f32]),
+    /// The first head: each row written as far as `entropy::mean_x_ln_x_before` reads it
+    /// (`entropy::readable_prefix_len`), its zeros past the last visible key included; the
+    /// rest of the row is never read.
+    Start {
+        sums: &'a mut [f32],
+        visible: &'a [usize],
+    },
+    /// Added to the sum of the heads before, up to each row's last visible key.
+    Add {
+        sums: &'a mut [f32],
+        visible: &'a [usize],
+    },
+    /// The last head: per kept row, `Σ p̄ ln p̄` of `p̄ = (sum + p)/count` into `x_ln_x`
+    /// (`entropy::mean_x_ln_x_of_sum_before`, the bits of adding first and then
+    /// `mean_x_ln_x_before`), the sum not written.
+    Finish {
+        sums: &'a [f32],
+        visible: &'a [usize],
+        count: f32,
+        x_ln_x: &'a mut [f32],
+    },
 }
 
 impl WithSimd for Head<'_> {
@@ -634,7 +689,7 @@ impl WithSimd for Head<'_> {
     type Output = Vec<f32>;
 
     #[inline(always)]
-    fn with_simd<S: Simd>(self, simd: S) -> Self::Output {
+    fn with_simd<S: Simd>(mut self, simd: S) -> Self::Output {
         let (n_q, n_k, n_kp, hd) = (self.n_q, self.n_k, self.n_kp, self.hd);
         let mut out = vec![0.0f32; n_q * hd];
         let mut scores = vec![0.0f32; ROWS * n_kp];
@@ -651,16 +706,34 @@ impl WithSimd for Head<'_> {
                 _ => self.block::<S, 1>(simd, i, &mut scores, &mut lanes, &mut out),
             }
             for r in 0..rows {
-                if self.keep.contains(&(i + r)) {
-                    let at = (i + r - self.keep.start) * n_k;
-                    let len = self.kept_keys.map_or(n_k, |v| v[i + r]);
-                    let (kept, row) = (&mut self.probs[at..at + len], &scores[r * n_kp..][..len]);
-                    if self.accumulate {
-                        for (k, &p) in kept.iter_mut().zip(row) {
-                            *k += p;
+                if !self.keep.contains(&(i + r)) {
+                    continue;
+                }
+                let (at, row) = ((i + r - self.keep.start) * n_k, &scores[r * n_kp..][..n_kp]);
+                match &mut self.sink {
+                    Sink::Write(probs) => probs[at..at + n_k].copy_from_slice(&row[..n_k]),
+                    Sink::Start { sums, visible } => {
+                        let len = readable_prefix_len(n_k, visible[i + r]);
+                        sums[at..at + len].copy_from_slice(&row[..len]);
+                    }
+                    Sink::Add { sums, visible } => {
+                        let len = visible[i + r];
+                        for (s, &p) in sums[at..at + len].iter_mut().zip(row) {
+                            *s += p;
                         }
-                    } else {
-                        kept.copy_from_slice(row);
+                    }
+                    Sink::Finish {
+                        sums,
+                        visible,
+                        count,
+                        x_ln_x,
+                    } => {
+                        x_ln_x[i + r - self.keep.start] = mean_x_ln_x_of_sum_before(
+                            &sums[at..at + n_k],
+                            row,
+                            visible[i + r],
+                            *count,
+                        );
                     }
                 }
             }

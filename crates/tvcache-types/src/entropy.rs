@@ -148,13 +148,43 @@ pub fn mean_x_ln_x_before(row: &[f32], nonzero: usize, count: f32) -> f32 {
     scaled_x_ln_x(readable_prefix(row, nonzero), |x| x / count)
 }
 
+/// [`mean_x_ln_x_before`] of `row + add` (element by element, one rounding each) without
+/// writing the sum: the last head of a head sum adds its probabilities and takes the sums in
+/// one pass. Both rows are zero from `nonzero` on (causally masked probabilities), and `add`
+/// is at least as long as the entries read.
+#[inline(always)]
+pub fn mean_x_ln_x_of_sum_before(row: &[f32], add: &[f32], nonzero: usize, count: f32) -> f32 {
+    let read = readable_prefix(row, nonzero);
+    let add = &add[..read.len()];
+    let mut xlx = [0.0f32; LANES];
+    let chunks = read.chunks_exact(LANES).zip(add.chunks_exact(LANES));
+    for (chunk, more) in chunks {
+        for i in 0..LANES {
+            xlx[i] += x_ln_x((chunk[i] + more[i]) / count);
+        }
+    }
+    let mut h: f32 = xlx.iter().sum();
+    let whole = read.len() - read.len() % LANES;
+    for (&x, &y) in read[whole..].iter().zip(&add[whole..]) {
+        h += x_ln_x((x + y) / count);
+    }
+    h
+}
+
 /// The entries [`sum_x_ln_x_before`] reads: up to `nonzero` rounded up to whole [`LANES`]
 /// chunks, or the whole row when that reaches into its tail.
 #[inline(always)]
 fn readable_prefix(row: &[f32], nonzero: usize) -> &[f32] {
-    let whole = row.len() - row.len() % LANES;
+    &row[..readable_prefix_len(row.len(), nonzero)]
+}
+
+/// How many entries of a row of `len` [`sum_x_ln_x_before`] and [`mean_x_ln_x_before`] read:
+/// `nonzero` rounded up to whole [`LANES`] chunks, or `len` when that reaches into the tail.
+#[inline(always)]
+pub fn readable_prefix_len(len: usize, nonzero: usize) -> usize {
+    let whole = len - len % LANES;
     let read = nonzero.div_ceil(LANES) * LANES;
-    if read <= whole { &row[..read] } else { row }
+    if read <= whole { read } else { len }
 }
 
 /// `x ln x`, no branch: zero and subnormal `x` are handled by [`fast_ln`] staying finite there.
@@ -267,6 +297,34 @@ mod tests {
                     assert_eq!(
                         one_pass.to_bits(),
                         two.to_bits(),
+                        "n {n}, {nonzero}, {count}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_sum_of_two_rows_is_added_first_to_the_bit() {
+        for n in [1, 15, 16, 17, 40, 282] {
+            for nonzero in [0, 1, n / 2, n] {
+                let part = |seed: usize| -> Vec<f32> {
+                    (0..n + 9)
+                        .map(|j| {
+                            if j < nonzero {
+                                ((j + seed) * 53 % 97) as f32 / 13.0
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect()
+                };
+                let (row, add) = (part(0)[..n].to_vec(), part(5));
+                let added: Vec<f32> = row.iter().zip(&add).map(|(&x, &y)| x + y).collect();
+                for count in [1.0f32, 3.0, 8.0] {
+                    assert_eq!(
+                        mean_x_ln_x_of_sum_before(&row, &add, nonzero, count).to_bits(),
+                        mean_x_ln_x_before(&added, nonzero, count).to_bits(),
                         "n {n}, {nonzero}, {count}"
                     );
                 }
