@@ -547,7 +547,7 @@ fn eval_image_swap_uses_the_other_episodes_picture() {
 
 /// `--aux-weight` trains an auxiliary head on every episode's `privileged` rows and keeps it
 /// through `--init`; an episode without them, or a policy without the head under `--init`, is
-/// refused with the file named and nothing written.
+/// refused with the file named and nothing written. `eval` reports the head's error.
 #[test]
 fn aux_weight_trains_a_head_on_the_privileged_state() {
     let dir = scratch("train-aux");
@@ -613,5 +613,55 @@ fn aux_weight_trains_a_head_on_the_privileged_state() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("aux_dim"), "{}", stderr(&o));
     assert!(!refused.exists());
+
+    // `eval` reports the head's error per state dimension beside the per-task mean state's.
+    let aux_report = |model: &std::path::Path| -> serde_json::Value {
+        let o = tvcache(&[
+            "eval",
+            "--model",
+            model.to_str().unwrap(),
+            "--episodes",
+            data.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        report["aux"].clone()
+    };
+    let states: Vec<[f64; 3]> = ["ep_100", "ep_101"]
+        .iter()
+        .flat_map(|ep| {
+            let v = json(&data.join(ep).join("episode.json"));
+            v["privileged"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|r| std::array::from_fn(|d| r[d].as_f64().unwrap() as f32 as f64))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let n = states.len() as f64;
+    let rows = aux_report(&model);
+    let rows = rows.as_array().expect("an aux section");
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    for row in rows {
+        assert_eq!(row["frames"], states.len(), "{row}");
+        for d in 0..3 {
+            let mean = states.iter().map(|s| s[d]).sum::<f64>() / n;
+            let constant = states.iter().map(|s| (s[d] - mean).abs()).sum::<f64>() / n;
+            let got = row["constant"][d].as_f64().unwrap();
+            assert!((got - constant).abs() < 1e-6, "s{d}: {got} vs {constant}");
+            assert!(row["policy"][d].as_f64().unwrap() >= 0.0, "{row}");
+        }
+    }
+    assert_eq!(rows[0]["task"], "reach-v3");
+    assert_eq!(rows[1]["task"], "overall");
+    // Without the head, or with an episode of the task lacking the state, there is none.
+    assert!(aux_report(&plain_model).is_null());
+    let path = data.join("ep_101/episode.json");
+    let mut v = json(&path);
+    v.as_object_mut().unwrap().remove("privileged");
+    std::fs::write(&path, v.to_string()).unwrap();
+    assert!(aux_report(&model).is_null());
     let _ = std::fs::remove_dir_all(&dir);
 }

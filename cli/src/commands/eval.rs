@@ -18,6 +18,11 @@
 //! - **Attention structure**: per layer and head, the text→vision entropy `H_l^(n)` of paper
 //!   §III-C (mean over text rows and over every step of every episode) against the uniform
 //!   maximum `ln L_v`, and the layers TVCache selects for reuse on these episodes.
+//! - **Localisation** (a policy trained with an auxiliary head, `train --aux-weight`, on
+//!   episodes that carry `privileged` rows): per task and state dimension, the head's mean
+//!   absolute error in the state's units against the best constant's (the per-task mean of the
+//!   evaluated episodes' rows, as for the action error): whether the visual tokens locate what
+//!   the head was trained to find (the recorder's object and goal positions).
 //! - **Depth**: how many reuse-layer sets eq. (4)'s constraints allow in this model (`K` layers
 //!   at least `d_min` apart) and how many distinct ones TVCache chose on these episodes.
 
@@ -75,6 +80,19 @@ pub struct WordingErrors {
     pub worst: f64,
 }
 
+/// One task's auxiliary-head errors, per privileged-state dimension.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AuxErrors {
+    /// Task name, or `overall`.
+    pub task: String,
+    /// Frames judged.
+    pub frames: usize,
+    /// Per dimension, the head's mean absolute error in the state's units.
+    pub policy: Vec<f64>,
+    /// Per dimension, the per-task mean state's.
+    pub constant: Vec<f64>,
+}
+
 /// One task's action errors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TaskErrors {
@@ -121,6 +139,10 @@ pub struct PolicyReport {
     /// Per task with held-out wordings (`--paraphrases`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub wording: Vec<WordingErrors>,
+    /// Per task whose every episode carries `privileged` rows of the auxiliary head's width,
+    /// then `overall` (none without the head).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub aux: Vec<AuxErrors>,
     /// The reuse-layer sets the model allows and TVCache chose.
     pub depth: DepthFacts,
 }
@@ -237,15 +259,28 @@ pub fn evaluate(
         steps: 0,
     };
     let wordings_of = |task: &str| held_out.get(task).map_or(&[][..], Vec::as_slice);
+    // The auxiliary head's error, for a task whose every episode has the state it predicts.
+    let aux_dim = cfg.aux_dim;
+    let aux_task = |idx: &[usize]| {
+        model.aux_head.is_some()
+            && aux_dim > 0
+            && idx
+                .iter()
+                .all(|&i| ds.episodes[i].privileged_dim() == Some(aux_dim))
+    };
     let extra: usize = tasks
         .iter()
         .map(|(task, idx)| {
             let frames: usize = idx.iter().map(|&i| ds.episodes[i].len()).sum();
-            frames * (wordings_of(task.as_str()).len() + usize::from(idx.len() > 1))
+            let runs = wordings_of(task.as_str()).len()
+                + usize::from(idx.len() > 1)
+                + usize::from(aux_task(idx));
+            frames * runs
         })
         .sum();
     let bar = crate::util::progress::bar(session.queries() as u64 * 2 + extra as u64, "evaluating");
     let mut wording: Vec<WordingErrors> = Vec::new();
+    let mut aux_rows: Vec<AuxErrors> = Vec::new();
     let mut rows: Vec<TaskErrors> = Vec::new();
     // Every token computed: the full-token method, capturing every head's text→vision block at
     // every layer for the entropies; the swapped instruction without capture.
@@ -279,6 +314,28 @@ pub fn evaluate(
         let constant: Vec<f32> = mean.iter().map(|m| (m / count as f64) as f32).collect();
         let wordings = wordings_of(task.as_str());
         let mut per_wording = vec![0.0f64; wordings.len()];
+        let mut aux = aux_task(idx).then(|| {
+            let rows = || {
+                idx.iter()
+                    .flat_map(|&i| ds.episodes[i].privileged.iter().flatten())
+            };
+            let n = rows().count().max(1) as f64;
+            let mut mean = vec![0.0f64; aux_dim];
+            for row in rows() {
+                for (m, &v) in mean.iter_mut().zip(row) {
+                    *m += f64::from(v) / n;
+                }
+            }
+            (
+                mean,
+                AuxErrors {
+                    task: task.clone(),
+                    frames: 0,
+                    policy: vec![0.0; aux_dim],
+                    constant: vec![0.0; aux_dim],
+                },
+            )
+        });
         let mut e = TaskErrors {
             task: task.clone(),
             episodes: idx.len(),
@@ -317,6 +374,23 @@ pub fn evaluate(
                 );
                 bar.inc(1);
                 let expert = &ep.actions[t];
+                if let Some((mean, errors)) = &mut aux {
+                    let truth = &ep.privileged.as_ref().context("privileged rows")?[t];
+                    let predicted = model
+                        .predict_aux(&tvcache_model::Observation {
+                            frames: &frames,
+                            prompt: &model.encode(obs.instruction),
+                            proprio: obs.proprio,
+                        })?
+                        .context("the auxiliary head")?;
+                    for d in 0..aux_dim {
+                        let x = f64::from(truth[d]);
+                        errors.policy[d] += (f64::from(predicted[d]) - x).abs();
+                        errors.constant[d] += (mean[d] - x).abs();
+                    }
+                    errors.frames += 1;
+                    bar.inc(1);
+                }
                 if let Some(donor) = donor {
                     let pixels = query_frames(donor, t.min(donor.len() - 1), model)?;
                     let frames = as_frames(&pixels, model)?;
@@ -366,8 +440,36 @@ pub fn evaluate(
             });
         }
         rows.push(e);
+        if let Some((_, errors)) = aux {
+            aux_rows.push(errors);
+        }
     }
     bar.finish_and_clear();
+    if let Some(first) = aux_rows.first() {
+        let dims = first.policy.len();
+        let mut overall = AuxErrors {
+            task: "overall".into(),
+            frames: 0,
+            policy: vec![0.0; dims],
+            constant: vec![0.0; dims],
+        };
+        for r in &mut aux_rows {
+            overall.frames += r.frames;
+            let n = r.frames.max(1) as f64;
+            for d in 0..dims {
+                overall.policy[d] += r.policy[d];
+                overall.constant[d] += r.constant[d];
+                r.policy[d] /= n;
+                r.constant[d] /= n;
+            }
+        }
+        let n = overall.frames.max(1) as f64;
+        for d in 0..dims {
+            overall.policy[d] /= n;
+            overall.constant[d] /= n;
+        }
+        aux_rows.push(overall);
+    }
     let mut overall = TaskErrors {
         task: "overall".into(),
         episodes: 0,
@@ -470,6 +572,7 @@ pub fn evaluate(
             .map(|&c| c as f64 / queries.max(1) as f64)
             .collect(),
         wording,
+        aux: aux_rows,
         depth,
     })
 }
@@ -545,6 +648,31 @@ pub fn markdown(r: &PolicyReport) -> String {
                 w.held_out / w.recorded.max(1e-12),
                 w.worst
             );
+        }
+    }
+    if let Some(first) = r.aux.first() {
+        let _ = writeln!(s, "\n## Localisation: the auxiliary head\n");
+        let _ = writeln!(
+            s,
+            "The auxiliary head's prediction of each frame's `privileged` state from the visual \
+             tokens (training only; inference never runs it), mean absolute error per dimension \
+             in the state's units, against the per-task mean state of these episodes \
+             (policy / constant). In episodes from `tools/record_metaworld.py --privileged` they \
+             are the object's position (s0–s2) and the goal's (s3–s5), in metres.\n"
+        );
+        let dims = first.policy.len();
+        let _ = write!(s, "| task | frames |");
+        for d in 0..dims {
+            let _ = write!(s, " s{d} |");
+        }
+        let _ = writeln!(s);
+        let _ = writeln!(s, "|---|---:|{}", "---:|".repeat(dims));
+        for a in &r.aux {
+            let _ = write!(s, "| {} | {} |", a.task, a.frames);
+            for (p, c) in a.policy.iter().zip(&a.constant) {
+                let _ = write!(s, " {p:.4} / {c:.4} |");
+            }
+            let _ = writeln!(s);
         }
     }
     let _ = writeln!(s, "\n## Text→vision attention entropy per layer and head\n");

@@ -308,6 +308,20 @@ impl Vla {
         (actions, aux)
     }
 
+    /// The auxiliary head's prediction of one step's privileged state, in the state's own units
+    /// (the head's normalisation undone, [`Vla::unnormalize_aux`]), from the training forward
+    /// with every token computed ([`Vla::predict_batch_aux`] on a batch of one); `None` for a
+    /// policy without the head. Inference never runs it; `tvcache eval` reads it to see whether
+    /// the visual tokens locate what the head was trained to find.
+    pub fn predict_aux(&self, obs: &Observation<'_>) -> Result<Option<Vec<f32>>, ModelError> {
+        if self.aux_head.is_none() {
+            return Ok(None);
+        }
+        let (embeds, _) = self.embed(obs)?;
+        let (_, aux) = self.predict_batch_aux(embeds.unsqueeze_dim(0));
+        Ok(aux.map(|aux| self.unnormalize_aux(&crate::llama::host_f32(aux))))
+    }
+
     /// One control step under `plan`: the embedding, the planned forward (the probe may drop
     /// tokens before the first layer and after any layer, [`Probe`]) and the action head.
     pub fn step(
@@ -345,11 +359,7 @@ impl Vla {
     pub fn unnormalize(&self, row: &[f32]) -> Vec<f32> {
         match &self.config.action_bounds {
             None => row.to_vec(),
-            Some((lo, hi)) => row
-                .iter()
-                .zip(lo.iter().zip(hi))
-                .map(|(&x, (&l, &h))| l + (x + 1.0) * 0.5 * (h - l))
-                .collect(),
+            Some((lo, hi)) => unnormalize_row(row, lo, hi),
         }
     }
 
@@ -374,6 +384,15 @@ impl Vla {
         }
     }
 
+    /// Maps a normalised privileged-state row back to the state's units with the auxiliary
+    /// head's bounds, as [`Vla::unnormalize`] maps actions.
+    pub fn unnormalize_aux(&self, row: &[f32]) -> Vec<f32> {
+        match &self.config.aux_bounds {
+            None => row.to_vec(),
+            Some((lo, hi)) => unnormalize_row(row, lo, hi),
+        }
+    }
+
     /// Maps a privileged-state row into `[-1, 1]` with the auxiliary head's bounds, clamped,
     /// as [`Vla::normalize`] maps actions.
     pub fn normalize_aux(&self, row: &[f32]) -> Vec<f32> {
@@ -382,6 +401,14 @@ impl Vla {
             Some((lo, hi)) => normalize_row(row, lo, hi),
         }
     }
+}
+
+/// `l + (x + 1)·(h − l)/2` per value: `[-1, 1]` back to the bounds.
+fn unnormalize_row(row: &[f32], lo: &[f32], hi: &[f32]) -> Vec<f32> {
+    row.iter()
+        .zip(lo.iter().zip(hi))
+        .map(|(&x, (&l, &h))| l + (x + 1.0) * 0.5 * (h - l))
+        .collect()
 }
 
 /// `2·(x − l)/(h − l) − 1` per value, clamped to `[-1, 1]`; 0 where `h = l`.
@@ -441,6 +468,17 @@ pub fn patchify(frames: &[Frame<'_>], grid: &VisualGrid) -> Result<Vec<f32>, Mod
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bounds_map_both_ways_by_hand() {
+        let (lo, hi) = ([0.0f32, -2.0], [10.0f32, 2.0]);
+        assert_eq!(unnormalize_row(&[-1.0, 0.5], &lo, &hi), vec![0.0, 1.0]);
+        assert_eq!(unnormalize_row(&[1.0, -0.5], &lo, &hi), vec![10.0, -1.0]);
+        assert_eq!(normalize_row(&[5.0, 1.0], &lo, &hi), vec![0.0, 0.5]);
+        // Outside the bounds normalising clamps; unnormalising does not.
+        assert_eq!(normalize_row(&[20.0, -9.0], &lo, &hi), vec![1.0, -1.0]);
+        assert_eq!(unnormalize_row(&[3.0, 0.0], &lo, &hi), vec![20.0, 0.0]);
+    }
 
     #[test]
     fn patchify_by_hand() {

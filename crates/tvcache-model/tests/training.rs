@@ -228,6 +228,17 @@ fn an_auxiliary_head_learns_its_target_and_never_changes_inference() {
         act(&with),
         "the head changes nothing at inference"
     );
+    // `predict_aux` is the training forward's head output for this one step.
+    assert_eq!(plain.predict_aux(&obs).unwrap(), None);
+    let (embeds, _) = with.embed(&obs).unwrap();
+    let (_, batch_aux) = with.predict_batch_aux(embeds.unsqueeze_dim(0));
+    let expected: Vec<f32> = batch_aux.unwrap().into_data().try_into_vec().unwrap();
+    let got = with.predict_aux(&obs).unwrap().expect("a head");
+    assert_eq!(got.len(), 2);
+    for (g, e) in got.iter().zip(&expected) {
+        // Bounds [-1, 1]: undoing the normalisation is the identity, up to rounding.
+        assert!((g - e).abs() < 1e-6, "{got:?} vs {expected:?}");
+    }
 
     let device = Trainer::device(Device::flex());
     let aux_settings = OptimSettings {
