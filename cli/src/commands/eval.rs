@@ -352,6 +352,12 @@ pub fn evaluate(
             let ep = &ds.episodes[i];
             // The task's next episode, whose picture replaces this one's (none if alone).
             let donor = (idx.len() > 1).then(|| &ds.episodes[idx[(k + 1) % idx.len()]]);
+            // The auxiliary head's forward takes prompt ids (the session tokenizes its own).
+            let prompt = if aux.is_some() {
+                model.encode(&ep.instruction)
+            } else {
+                Vec::new()
+            };
             for t in 0..ep.len() {
                 let pixels = query_frames(ep, t, model)?;
                 let frames = as_frames(&pixels, model)?;
@@ -379,7 +385,7 @@ pub fn evaluate(
                     let predicted = model
                         .predict_aux(&tvcache_model::Observation {
                             frames: &frames,
-                            prompt: &model.encode(obs.instruction),
+                            prompt: &prompt,
                             proprio: obs.proprio,
                         })?
                         .context("the auxiliary head")?;
