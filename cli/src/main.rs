@@ -13,7 +13,7 @@ use clap::{Parser, Subcommand};
 use crate::commands::{backbone, eval, flops, init_model, merge, run, serve, sweep, train, viz};
 
 /// mimalloc keeps the buffers a forward frees for the next layer; glibc's allocator hands them
-/// back to the kernel and faults them in again, a fifth of a step on the bundled model.
+/// back to the kernel and faults them in again, a fifth of a step on the 8-layer model.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 

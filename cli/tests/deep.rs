@@ -1,6 +1,6 @@
-//! The 32-layer policy (`fixtures/model-deep/`) on the bundled reach episodes: it is as deep as
+//! The bundled 32-layer policy (`fixtures/model/`) on the bundled reach episodes: it is as deep as
 //! the layer rules of the paper and of VLA-Cache need, and what they choose on it is what they
-//! say. The other command-line tests replay with the default `fixtures/model/` (8 layers).
+//! say. The other command-line tests replay with the 8-layer `fixtures/model-small/`.
 
 #![allow(clippy::unwrap_used)]
 
@@ -10,8 +10,8 @@ mod common;
 
 use common::{per_query, reach_report_with, root};
 
-/// The deep policy's directory.
-const DEEP: &str = "fixtures/model-deep";
+/// The deep policy's directory, the bundled one.
+const DEEP: &str = "fixtures/model";
 
 /// `tvcache run` with the deep policy on the reach fixtures.
 fn deep_report(method: &str, retention: &str) -> Value {

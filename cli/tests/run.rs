@@ -234,6 +234,7 @@ fn run_capped(isa: &str, method: &str, name: &str) -> (std::process::Output, Pat
             method,
         ])
         .args(["--retention", "0.25", "--json", json.to_str().unwrap()])
+        .args(["--model", common::SMALL])
         .env("TVCACHE_MAX_ISA", isa)
         .current_dir(root())
         .output()
@@ -342,6 +343,8 @@ fn a_killed_run_keeps_every_finished_episode() {
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tvcache"))
         .args([
             "run",
+            "--model",
+            common::SMALL,
             "--episodes",
             "fixtures/episodes",
             "--method",

@@ -34,8 +34,9 @@ impl Drop for Server {
 
 fn start(args: &[&str]) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_tvcache"))
-        .args(["serve", "--port", "0", "--quiet"])
-        .args(args)
+        .args(common::with_small(
+            &[&["serve", "--port", "0", "--quiet"][..], args].concat(),
+        ))
         .current_dir(root())
         .stdout(Stdio::piped())
         .spawn()

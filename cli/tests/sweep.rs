@@ -12,7 +12,7 @@ use serde_json::Value;
 
 mod common;
 
-use common::{root, scratch, stderr, tvcache};
+use common::{root, scratch, stderr, tvcache, with_small};
 
 /// The small grid: vanilla, tvcache at 50 % and 12.5 %.
 const GRID: &[&str] = &[
@@ -173,7 +173,7 @@ fn resume_after_a_kill_gives_the_same_results() {
     let dir = scratch("killed");
     let results = dir.join("results.jsonl");
     let mut child = Command::new(env!("CARGO_BIN_EXE_tvcache"))
-        .args(sweep_args(&dir, &[]))
+        .args(with_small(&sweep_args(&dir, &[])))
         .current_dir(root())
         .stdout(Stdio::null())
         .stderr(Stdio::null())

@@ -984,9 +984,9 @@ mod tests {
             root,
             &[
                 "--model",
-                "fixtures/model-deep",
+                "fixtures/model-small",
                 "--out",
-                "docs/reports/deep",
+                "docs/reports/model-small",
                 "--methods",
                 "tvcache",
                 "--retentions",
@@ -997,8 +997,8 @@ mod tests {
         assert_eq!(
             (a.model.as_str(), a.out.as_path(), a.methods, a.retentions),
             (
-                "fixtures/model-deep",
-                Path::new("docs/reports/deep"),
+                "fixtures/model-small",
+                Path::new("docs/reports/model-small"),
                 Some("tvcache".to_owned()),
                 Some("0.5".to_owned())
             )

@@ -38,7 +38,7 @@ pub struct ModelShape {
     #[arg(long)]
     pub gripper_dim: Option<usize>,
     /// The tokenizer learned from the episodes' instructions: `words` (one id per word seen,
-    /// `<unk>` for others, the bundled policy's) or `bpe` (subword pieces, so unseen words still
+    /// `<unk>` for others, the 8-layer `fixtures/model-small`'s) or `bpe` (subword pieces, so unseen words still
     /// map to pieces of them).
     #[arg(long, value_enum, default_value_t = TokenizerKind::Words)]
     #[serde(default)]
@@ -50,7 +50,7 @@ pub struct ModelShape {
     pub vocab_size: usize,
     /// Where the proprio embedding goes: `token-and-queries` (its own token, and added to every
     /// action query, so each query reads the robot's state directly) or `token` (its own token
-    /// only, read through attention: the bundled policy's). `docs/method.md`, "Proprio to the
+    /// only, read through attention: the 8-layer `fixtures/model-small`'s). `docs/method.md`, "Proprio to the
     /// action queries", has the measurement behind the default.
     #[arg(long, value_enum, default_value_t = ProprioInput::TokenAndQueries)]
     #[serde(default)]

@@ -16,10 +16,28 @@ pub fn root() -> PathBuf {
         .join("..")
 }
 
-/// Runs `tvcache args…` in the repository root.
+/// The 8-layer policy the command-line tests replay with: half the bundled 32-layer
+/// policy's FLOPs per query, and the one their per-layer arithmetic is worked out on (8 layers,
+/// 256 visual tokens). `cli/tests/deep.rs` runs the bundled `fixtures/model/`.
+pub const SMALL: &str = "fixtures/model-small";
+
+/// The commands that replay a policy (`--model`, default the bundled `fixtures/model/`).
+const REPLAYING: [&str; 5] = ["run", "sweep", "eval", "viz", "serve"];
+
+/// `args` with `--model` [`SMALL`] after the command when it replays a policy and names none.
+pub fn with_small<'a>(args: &[&'a str]) -> Vec<&'a str> {
+    let mut all = args.to_vec();
+    if args.first().is_some_and(|c| REPLAYING.contains(c)) && !args.contains(&"--model") {
+        all.splice(1..1, ["--model", SMALL]);
+    }
+    all
+}
+
+/// Runs `tvcache args…` in the repository root, replaying with [`SMALL`] unless `args` name a
+/// `--model` ([`with_small`]).
 pub fn tvcache(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_tvcache"))
-        .args(args)
+        .args(with_small(args))
         .current_dir(root())
         .output()
         .expect("binary runs")
@@ -38,13 +56,13 @@ pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-/// Runs `tvcache run --method M --retention R` on the bundled reach episodes and returns the
-/// JSON report; `name` keeps concurrent tests' scratch directories apart.
+/// Runs `tvcache run --method M --retention R` on the bundled reach episodes with [`SMALL`]
+/// and returns the JSON report; `name` keeps concurrent tests' scratch directories apart.
 pub fn reach_report(method: &str, retention: &str, name: &str) -> Value {
     reach_report_with(method, retention, name, &[])
 }
 
-/// [`reach_report`] with more flags of `run`.
+/// [`reach_report`] with more flags of `run` (a `--model` among them replaces [`SMALL`]).
 pub fn reach_report_with(method: &str, retention: &str, name: &str, extra: &[&str]) -> Value {
     let json = scratch(name).join("report.json");
     let mut args = vec![

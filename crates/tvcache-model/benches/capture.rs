@@ -1,9 +1,9 @@
 //! What VLA-Cache's layer entropy costs inside the attention kernel.
 //!
-//! `cargo bench -p tvcache-model --bench capture` times, on the bundled policy's attention shape
-//! (`fixtures/model`: 8 heads of 12, 282 tokens in OpenVLA-OFT's order, the action rows
-//! bidirectional), the 32-layer policy's (`fixtures/model-deep`: 8 heads of 8, 280 tokens) and
-//! the reference-size backbone's (8 heads of 32, 301 tokens),
+//! `cargo bench -p tvcache-model --bench capture` times, on the 8-layer policy's attention shape
+//! (`small`, `fixtures/model-small`: 8 heads of 12, 282 tokens in OpenVLA-OFT's order, the action
+//! rows bidirectional), the bundled 32-layer policy's (`deep`, `fixtures/model`: 8 heads of 8,
+//! 280 tokens) and the reference-size backbone's (8 heads of 32, 301 tokens),
 //! [`kernels::attention_into`] without kept rows (the layer of a step that captures nothing)
 //! against [`kernels::attention_with_entropy`] (the layer of a VLA-Cache step: the same output,
 //! and every row's `Σ p̄ ln p̄` of the head-averaged probabilities), the two alternating in every
@@ -127,7 +127,7 @@ fn main() {
     println!("threads: {}", rayon::current_num_threads());
     for shape in [
         Shape {
-            name: "bundled",
+            name: "small",
             heads: 8,
             hd: 12,
             tokens: 282,

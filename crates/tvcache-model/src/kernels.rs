@@ -337,7 +337,7 @@ pub struct EntropyAttention {
 }
 
 /// About this many query rows per task of [`attention_with_entropy`]. Measured against
-/// [`attention_into`] on the bundled policy's shape (282 rows and keys, 8 heads of 12, 2
+/// [`attention_into`] on the 8-layer policy's shape (282 rows and keys, 8 heads of 12, 2
 /// threads, AMD EPYC with AVX-512): 32 rows a task cost 3–9 % more time than it, 48–96 rows
 /// 0–5 %, two tasks of 141 rows 12–19 % (`docs/method.md`, "Capture cost").
 const ENTROPY_ROWS: usize = 64;
@@ -969,7 +969,7 @@ pub fn matmul(x: &[f32], n: usize, w: &PackedWeight) -> Vec<f32> {
 }
 
 /// Work too small to pay for handing part of it to another thread stays on one: below 2¹⁹
-/// multiply-adds (our choice: measured on the bundled model's projections with the forward
+/// multiply-adds (our choice: measured on the 8-layer model's projections with the forward
 /// inside the pool, where a split costs a join rather than a wake-up).
 const SPLIT_MIN_MACS: usize = 1 << 19;
 

@@ -34,14 +34,14 @@ pub struct VlaFile {
     #[serde(default)]
     pub gripper_dim: Option<usize>,
     /// Per-dimension bounds that map proprio values into `[-1, 1]` before the proprio
-    /// projection (absent: the values go in as recorded, as in the bundled policy).
+    /// projection (absent: the values go in as recorded, as in the 8-layer `fixtures/model-small`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub proprio_low: Option<Vec<f32>>,
     /// See `proprio_low`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub proprio_high: Option<Vec<f32>>,
     /// Whether the proprio embedding is also added to every action query, beside its own token
-    /// (absent: the token only, as in the bundled policy).
+    /// (absent: the token only, as in the 8-layer `fixtures/model-small`).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub proprio_to_queries: bool,
     /// Width of the training-only auxiliary head's target (0, or absent: no such head): the
