@@ -31,6 +31,9 @@ struct Shape {
     hd: usize,
     tokens: usize,
     action: usize,
+    /// Query rows: the last `rows` tokens (all of them for `tokens`), as at a layer after a
+    /// reuse layer, where the reused visual tokens' rows are not computed and every key is read.
+    rows: usize,
 }
 
 /// Values in `[-1, 1)` from a fixed splitmix64 stream.
@@ -55,12 +58,14 @@ fn bench(shape: &Shape) {
         hd,
         tokens: n,
         action,
+        rows: n_q,
     } = shape;
-    let q = values(heads * n * hd, 1);
+    let first = n - n_q;
+    let q = values(heads * n_q * hd, 1);
     let kt = kernels::transpose_keys(&values(heads * n * hd, 2), heads, n, hd);
     let vt = kernels::transpose_keys(&values(heads * n * hd, 3), heads, n, hd);
     let bidirectional = n - action;
-    let mask: Vec<bool> = (0..n)
+    let mask: Vec<bool> = (first..n)
         .flat_map(|i| (0..n).map(move |j| !(i >= bidirectional || j <= i)))
         .collect();
     let input = AttentionInput {
@@ -71,7 +76,7 @@ fn bench(shape: &Shape) {
         batch: 1,
         heads,
         kv_heads: heads,
-        n_q: n,
+        n_q,
         n_k: n,
         hd,
         keep: None,
@@ -115,7 +120,7 @@ fn bench(shape: &Shape) {
         }
     }
     println!(
-        "{name:8} {heads} heads of {hd}, {n} tokens: attention_into {:7.1} µs, \
+        "{name:8} {heads} heads of {hd}, {n_q:3} of {n} rows: attention_into {:7.1} µs, \
          with entropy {:7.1} µs, ratio {:.3} (median of {RUNS} paired rounds)",
         median(&plain).unwrap_or(f64::NAN) * 1e6,
         median(&with).unwrap_or(f64::NAN) * 1e6,
@@ -132,6 +137,7 @@ fn main() {
             hd: 12,
             tokens: 282,
             action: 8,
+            rows: 282,
         },
         Shape {
             name: "deep",
@@ -139,6 +145,23 @@ fn main() {
             hd: 8,
             tokens: 280,
             action: 8,
+            rows: 280,
+        },
+        Shape {
+            name: "deep",
+            heads: 8,
+            hd: 8,
+            tokens: 280,
+            action: 8,
+            rows: 140,
+        },
+        Shape {
+            name: "deep",
+            heads: 8,
+            hd: 8,
+            tokens: 280,
+            action: 8,
+            rows: 70,
         },
         Shape {
             name: "bench",
@@ -146,6 +169,7 @@ fn main() {
             hd: 32,
             tokens: 301,
             action: 8,
+            rows: 301,
         },
     ] {
         bench(&shape);

@@ -22,9 +22,7 @@ use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use pulp::{Scalar, Simd, WithSimd};
-use tvcache_types::entropy::{
-    LANES, mean_x_ln_x_before, mean_x_ln_x_of_sum_before, readable_prefix_len, vectorized,
-};
+use tvcache_types::entropy::{LANES, mean_x_ln_x_of_heads_before, readable_prefix_len, vectorized};
 
 /// Query rows per block: the scores of a block share every load of the keys.
 const ROWS: usize = 4;
@@ -283,7 +281,7 @@ fn attention_on(
             hd,
             scale,
             keep: keep.clone(),
-            sink: Sink::Write(probs),
+            probs,
         };
         dispatch(head, width)
     };
@@ -330,9 +328,9 @@ pub struct EntropyAttention {
     /// Per query row, `Σ_k p̄_k ln p̄_k` of its probabilities averaged over the heads
     /// (`p̄ = (p⁰ + p¹ + …)/N_H`, the heads added in order), `[B, n_q]`.
     pub mean_x_ln_x: Vec<f64>,
-    /// CPU time spent averaging the heads and taking the sums outside the head kernels, over
-    /// every task. Where no row is kept the heads add into the sums, and the last takes them,
-    /// inside the kernel: that time is not in it.
+    /// CPU time spent outside the head kernels on the sums, over every task: finding each row's
+    /// last visible key. The heads' sums and `Σ p̄ ln p̄` are taken inside the kernel
+    /// ([`HeadGroup`]), so their time is not in it.
     pub entropy_cpu: Duration,
 }
 
@@ -358,16 +356,18 @@ fn row_blocks(n_q: usize, threads: usize) -> Vec<Range<usize>> {
 /// [`attention_into`] that also returns, per query row, `Σ p̄ ln p̄` of the head-averaged
 /// probabilities (VLA-Cache's layer entropy is their mean, `planned::full_attention_entropy`).
 ///
-/// The work is split by blocks of query rows instead of by heads: a task runs every head for
-/// its rows in head order, so the heads' probabilities of a row are added while they are in
-/// the core's cache, and no `[N_H, n_q, n_k]` block goes through memory. Each row's numbers are
-/// those [`attention_into`] computes (a head's rows do not depend on which other rows it runs
-/// with), so the output and the kept rows have the same bits; the sums those of
-/// `full_attention_entropy` on the kept probabilities.
+/// The work is split by blocks of query rows instead of by heads: a task runs every head on
+/// each block of 4 of its rows, up to [`HEAD_GROUP`] heads one after the other ([`HeadGroup`]),
+/// and adds their probabilities of a row while they are in the core's cache, so no
+/// `[N_H, n_q, n_k]` block goes through memory. Each row's numbers are those [`attention_into`]
+/// computes (a head's rows do not depend on which other rows it runs with), so the output and
+/// the kept rows have the same bits; the sums those of `full_attention_entropy` on the kept
+/// probabilities.
 ///
-/// `sums` holds the running head sums of every row while the tasks run, `[B, n_q, n_k]`: a
-/// buffer kept across calls (resized, never cleared; the first head overwrites every value of
-/// its rows that the sums read), so a call neither allocates nor zeroes it. The last head adds
+/// `sums` holds the running head sums of every row between groups, `[B, n_q, n_k]`, when there
+/// are more heads than one group takes (otherwise it is emptied: the sums stay in registers): a
+/// buffer kept across calls (resized, never cleared; the first group overwrites every value of
+/// its rows that the sums read), so a call neither allocates nor zeroes it. The last group adds
 /// its probabilities and takes the row's sums in one pass, without writing them back.
 ///
 /// Its cost over [`attention_into`] on the same input: `cargo bench -p tvcache-model --bench
@@ -399,15 +399,17 @@ fn entropy_on(
         cpu: Duration,
     }
     // Each task's rows of the output and of the head sums, in task order: the rows of a task
-    // are contiguous in both, `[B, n_q, N_H·hd]` and `[B, n_q, n_k]`.
-    size_kept(sums, batch * n_q * n_k);
+    // are contiguous in both, `[B, n_q, N_H·hd]` and `[B, n_q, n_k]`. Heads that fit one group
+    // need no sums.
+    let sum_row = if heads > HEAD_GROUP { n_k } else { 0 };
+    size_kept(sums, batch * n_q * sum_row);
     let mut out = vec![0.0f32; batch * n_q * heads * hd];
     let mut parts: Vec<(&mut [f32], &mut [f32])> = Vec::with_capacity(batch * blocks);
     let (mut out_rest, mut sums_rest) = (&mut out[..], &mut sums[..]);
     for _ in 0..batch {
         for rows in &ranges {
             let (o, o_rest) = std::mem::take(&mut out_rest).split_at_mut(rows.len() * heads * hd);
-            let (s, s_rest) = std::mem::take(&mut sums_rest).split_at_mut(rows.len() * n_k);
+            let (s, s_rest) = std::mem::take(&mut sums_rest).split_at_mut(rows.len() * sum_row);
             parts.push((o, s));
             (out_rest, sums_rest) = (o_rest, s_rest);
         }
@@ -417,20 +419,6 @@ fn entropy_on(
         let len = rows.len();
         let kept_rows =
             keep.start.max(rows.start)..keep.end.min(rows.end).max(keep.start.max(rows.start));
-        // Without kept rows each head adds its probabilities to the sum inside the kernel
-        // (the first copies them): the same additions in the same head order. With kept rows
-        // each head's are needed on their own, so they go through `local`.
-        let fused = kept_rows.is_empty();
-        let mut local = if fused {
-            Vec::new()
-        } else {
-            vec![0.0f32; len * n_k]
-        };
-        let mut kept = Vec::with_capacity(heads * kept_rows.len() * n_k);
-        // The last head of a fused sum takes each row's `Σ p̄ ln p̄` as it adds its own
-        // probabilities (one head alone: the pass after the loop takes them).
-        let finish = fused && heads > 1;
-        let mut x_ln_x = vec![0.0f32; if finish { len } else { 0 }];
         // Past its last visible key a row's probabilities are zero in every head (a masked
         // score's exponential is exactly 0): the sums skip them, to the same bits.
         let start = Instant::now();
@@ -438,12 +426,12 @@ fn entropy_on(
             .clone()
             .map(|i| visible_keys(&input.mask[i * n_k..(i + 1) * n_k]))
             .collect();
-        let mut cpu = start.elapsed();
-        for h in 0..heads {
+        let cpu = start.elapsed();
+        let head = |h: usize| {
             let bh = b * heads + h;
             let kv = (b * kv_heads + h / group) * block;
             let at = (bh * n_q + rows.start) * hd;
-            let head = Head {
+            Head {
                 q: &input.q[at..at + len * hd],
                 kt: &input.kt[kv..kv + block],
                 vt: &input.vt[kv..kv + block],
@@ -454,78 +442,36 @@ fn entropy_on(
                 n_kp,
                 hd,
                 scale,
-                keep: 0..len,
-                // The first head writes each row as far as the sums read it, the zeros past its
-                // last visible key included (`sum` holds whatever the last call left). Every
-                // head's row is 0 past its last visible key, so the others add only the visible
-                // part; the last adds without writing.
-                sink: if !fused {
-                    Sink::Write(&mut local)
-                } else if h == 0 {
-                    Sink::Start {
-                        sums: &mut *sum,
-                        visible: &visible,
-                    }
-                } else if h + 1 < heads {
-                    Sink::Add {
-                        sums: &mut *sum,
-                        visible: &visible,
-                    }
-                } else {
-                    Sink::Finish {
-                        sums: &*sum,
-                        visible: &visible,
-                        count: heads as f32,
-                        x_ln_x: &mut x_ln_x,
-                    }
-                },
-            };
-            let o = dispatch(head, width);
-            for r in 0..len {
-                out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
+                keep: 0..0,
+                probs: &mut [],
             }
-            if fused {
-                continue;
-            }
-            for r in kept_rows.clone() {
-                kept.extend_from_slice(&local[(r - rows.start) * n_k..][..n_k]);
-            }
-            let start = Instant::now();
-            if h == 0 {
-                sum.copy_from_slice(&local);
-            } else {
-                vectorized(
-                    #[inline(always)]
-                    || {
-                        let rows = sum.chunks_exact_mut(n_k).zip(local.chunks_exact(n_k));
-                        for ((sum, local), &seen) in rows.zip(&visible) {
-                            for (s, &p) in sum[..seen].iter_mut().zip(&local[..seen]) {
-                                *s += p;
-                            }
-                        }
-                    },
-                );
-            }
-            cpu += start.elapsed();
-        }
-        let start = Instant::now();
-        let x_ln_x = if finish {
-            x_ln_x.into_iter().map(f64::from).collect()
-        } else {
-            vectorized(
-                #[inline(always)]
-                || {
-                    let mut row_sums = Vec::with_capacity(len);
-                    for (row, &seen) in sum.chunks_exact(n_k).zip(&visible) {
-                        row_sums.push(f64::from(mean_x_ln_x_before(row, seen, heads as f32)));
-                    }
-                    row_sums
-                },
-            )
         };
-        cpu += start.elapsed();
+        // The heads' probabilities are added where they are made, a group of heads at a time
+        // (`HeadGroup`): the same additions in the same head order as one head after another.
+        let mut x_ln_x = vec![0.0f32; len];
+        let local_kept = kept_rows.start - rows.start..kept_rows.end - rows.start;
+        let mut kept = vec![0.0f32; heads * local_kept.len() * n_k];
+        for g in (0..heads).step_by(HEAD_GROUP) {
+            let g = g..(g + HEAD_GROUP).min(heads);
+            let group = HeadGroup {
+                heads: g.clone().map(head).collect(),
+                first: g.start,
+                last: g.end == heads,
+                sums: &mut *sum,
+                visible: &visible,
+                count: heads as f32,
+                x_ln_x: &mut x_ln_x,
+                kept_rows: local_kept.clone(),
+                kept: &mut kept,
+            };
+            for (h, o) in g.zip(dispatch(group, width)) {
+                for r in 0..len {
+                    out[(r * heads + h) * hd..][..hd].copy_from_slice(&o[r * hd..(r + 1) * hd]);
+                }
+            }
+        }
         Done {
-            x_ln_x,
+            x_ln_x: x_ln_x.into_iter().map(f64::from).collect(),
             kept,
             kept_rows,
             cpu,
@@ -650,38 +596,8 @@ struct Head<'a> {
     hd: usize,
     scale: f32,
     keep: Range<usize>,
-    /// Where the kept rows' probabilities go.
-    sink: Sink<'a>,
-}
-
-/// Where a [`Head`] puts the probabilities of its kept rows: [`Sink::Write`], or a step of the
-/// head sums of [`attention_with_entropy`]. There `sums` is `[keep.len(), n_k]` and `visible`
-/// `[n_q]`, per row one past its last visible key: past it the row's probabilities are exactly
-/// 0 in every head.
-enum Sink<'a> {
-    /// `[keep.len(), n_k]`, every value overwritten.
-    Write(&'a mut [f32]),
-    /// The first head: each row written as far as `entropy::mean_x_ln_x_before` reads it
-    /// (`entropy::readable_prefix_len`), its zeros past the last visible key included; the
-    /// rest of the row is never read.
-    Start {
-        sums: &'a mut [f32],
-        visible: &'a [usize],
-    },
-    /// Added to the sum of the heads before, up to each row's last visible key.
-    Add {
-        sums: &'a mut [f32],
-        visible: &'a [usize],
-    },
-    /// The last head: per kept row, `Σ p̄ ln p̄` of `p̄ = (sum + p)/count` into `x_ln_x`
-    /// (`entropy::mean_x_ln_x_of_sum_before`, the bits of adding first and then
-    /// `mean_x_ln_x_before`), the sum not written.
-    Finish {
-        sums: &'a [f32],
-        visible: &'a [usize],
-        count: f32,
-        x_ln_x: &'a mut [f32],
-    },
+    /// The kept rows' probabilities, `[keep.len(), n_k]`, every value overwritten.
+    probs: &'a mut [f32],
 }
 
 impl WithSimd for Head<'_> {
@@ -689,7 +605,7 @@ impl WithSimd for Head<'_> {
     type Output = Vec<f32>;
 
     #[inline(always)]
-    fn with_simd<S: Simd>(mut self, simd: S) -> Self::Output {
+    fn with_simd<S: Simd>(self, simd: S) -> Self::Output {
         let (n_q, n_k, n_kp, hd) = (self.n_q, self.n_k, self.n_kp, self.hd);
         let mut out = vec![0.0f32; n_q * hd];
         let mut scores = vec![0.0f32; ROWS * n_kp];
@@ -697,45 +613,13 @@ impl WithSimd for Head<'_> {
         let mut i = 0;
         while i < n_q {
             let rows = (n_q - i).min(ROWS);
-            // A short last block runs as one block of its size: each row's numbers are the
-            // same whatever block it is in, and a block shares every key load among its rows.
-            match rows {
-                ROWS => self.block::<S, ROWS>(simd, i, &mut scores, &mut lanes, &mut out),
-                3 => self.block::<S, 3>(simd, i, &mut scores, &mut lanes, &mut out),
-                2 => self.block::<S, 2>(simd, i, &mut scores, &mut lanes, &mut out),
-                _ => self.block::<S, 1>(simd, i, &mut scores, &mut lanes, &mut out),
-            }
+            self.rows(simd, i, rows, &mut scores, &mut lanes, &mut out);
             for r in 0..rows {
                 if !self.keep.contains(&(i + r)) {
                     continue;
                 }
                 let (at, row) = ((i + r - self.keep.start) * n_k, &scores[r * n_kp..][..n_kp]);
-                match &mut self.sink {
-                    Sink::Write(probs) => probs[at..at + n_k].copy_from_slice(&row[..n_k]),
-                    Sink::Start { sums, visible } => {
-                        let len = readable_prefix_len(n_k, visible[i + r]);
-                        sums[at..at + len].copy_from_slice(&row[..len]);
-                    }
-                    Sink::Add { sums, visible } => {
-                        let len = visible[i + r];
-                        for (s, &p) in sums[at..at + len].iter_mut().zip(row) {
-                            *s += p;
-                        }
-                    }
-                    Sink::Finish {
-                        sums,
-                        visible,
-                        count,
-                        x_ln_x,
-                    } => {
-                        x_ln_x[i + r - self.keep.start] = mean_x_ln_x_of_sum_before(
-                            &sums[at..at + n_k],
-                            row,
-                            visible[i + r],
-                            *count,
-                        );
-                    }
-                }
+                self.probs[at..at + n_k].copy_from_slice(&row[..n_k]);
             }
             i += rows;
         }
@@ -744,6 +628,27 @@ impl WithSimd for Head<'_> {
 }
 
 impl Head<'_> {
+    /// Rows `first..first + rows`, `rows ≤ ROWS`, as [`Head::block`]. A short last block runs as
+    /// one block of its size: each row's numbers are the same whatever block it is in, and a
+    /// block shares every key load among its rows.
+    #[inline(always)]
+    fn rows<S: Simd>(
+        &self,
+        simd: S,
+        first: usize,
+        rows: usize,
+        scores: &mut [f32],
+        lanes: &mut [f32],
+        out: &mut [f32],
+    ) {
+        match rows {
+            ROWS => self.block::<S, ROWS>(simd, first, scores, lanes, out),
+            3 => self.block::<S, 3>(simd, first, scores, lanes, out),
+            2 => self.block::<S, 2>(simd, first, scores, lanes, out),
+            _ => self.block::<S, 1>(simd, first, scores, lanes, out),
+        }
+    }
+
     /// Rows `first..first + R`: their probabilities into `scores[r·n_kp..]`, their outputs
     /// into `out`.
     #[inline(always)]
@@ -820,6 +725,134 @@ impl Head<'_> {
         for (s, part) in sums.iter_mut().zip(lanes.chunks_exact(LANES)) {
             *s = part.iter().fold(0.0, |a, &x| a + x);
         }
+    }
+}
+
+/// Query heads a task of [`attention_with_entropy`] runs together on each block of rows when it
+/// keeps no row ([`HeadGroup`]): every head of the 32-layer and the 8-layer policies and of the
+/// reference-size backbone. Their keys and values then stream from the second-level cache for
+/// every block (147 KB for the 32-layer policy, 655 KB at reference size), and the head sum
+/// never goes through memory; measured better than groups of 1, 2 and 4 on all three shapes
+/// (`cargo bench -p tvcache-model --bench capture`; `docs/method.md`, "Capture cost").
+const HEAD_GROUP: usize = 8;
+
+/// A group of consecutive heads of one task of [`attention_with_entropy`], over the task's rows:
+/// for each block of `ROWS` rows each head computes its probabilities and output ([`Head::rows`]),
+/// then the group's probabilities are added to the rows' head sum in head order: the first
+/// group writes the sum (as far as `entropy::mean_x_ln_x_before` reads it), a middle group adds
+/// to it, the last takes each row's `Σ p̄ ln p̄` without writing it
+/// (`entropy::mean_x_ln_x_of_heads_before`); one group that holds every head needs no sum at
+/// all. Each value is the same additions in the same order as adding the heads one by one.
+struct HeadGroup<'a> {
+    /// The group's heads, in order (at most [`HEAD_GROUP`]); their `keep` and `probs` are not
+    /// used.
+    heads: Vec<Head<'a>>,
+    /// The index of the group's first head among all heads (0: the group starts the sums).
+    first: usize,
+    /// Whether it holds the last head (it finishes them).
+    last: bool,
+    /// The running head sums of the task's rows, `[n_q, n_k]`; unread with `first` and
+    /// unwritten with `last`.
+    sums: &'a mut [f32],
+    /// Per row, one past its last visible key.
+    visible: &'a [usize],
+    /// The number of heads the sums average.
+    count: f32,
+    /// Per row, `Σ p̄ ln p̄`, written by the last group.
+    x_ln_x: &'a mut [f32],
+    /// The rows whose probabilities are kept, per head.
+    kept_rows: Range<usize>,
+    /// Their probabilities, `[N_H, kept_rows.len(), n_k]` (every head's, not only the group's).
+    kept: &'a mut [f32],
+}
+
+impl WithSimd for HeadGroup<'_> {
+    /// Each head's output `[n_q, hd]`, in order.
+    type Output = Vec<Vec<f32>>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) -> Self::Output {
+        let g = self.heads.len();
+        assert!((1..=HEAD_GROUP).contains(&g), "a group of {g} heads");
+        let (n_q, n_k, n_kp, hd) = {
+            let h = &self.heads[0];
+            (h.n_q, h.n_k, h.n_kp, h.hd)
+        };
+        let mut outs = vec![vec![0.0f32; n_q * hd]; g];
+        let mut scores = vec![0.0f32; g * ROWS * n_kp];
+        let mut lanes = vec![0.0f32; ROWS * hd * LANES];
+        let mut i = 0;
+        while i < n_q {
+            let rows = (n_q - i).min(ROWS);
+            for ((head, part), out) in self
+                .heads
+                .iter()
+                .zip(scores.chunks_exact_mut(ROWS * n_kp))
+                .zip(&mut outs)
+            {
+                head.rows(simd, i, rows, part, &mut lanes, out);
+            }
+            for r in 0..rows {
+                let mut probs: [&[f32]; HEAD_GROUP] = [&[]; HEAD_GROUP];
+                for (h, p) in probs.iter_mut().take(g).enumerate() {
+                    *p = &scores[(h * ROWS + r) * n_kp..][..n_k];
+                }
+                let probs = &probs[..g];
+                if self.kept_rows.contains(&(i + r)) {
+                    let (rows, row) = (self.kept_rows.len(), i + r - self.kept_rows.start);
+                    for (h, p) in probs.iter().enumerate() {
+                        let at = ((self.first + h) * rows + row) * n_k;
+                        self.kept[at..at + n_k].copy_from_slice(p);
+                    }
+                }
+                let (seen, at) = (self.visible[i + r], (i + r) * n_k);
+                let first = self.first == 0;
+                if self.last {
+                    let sum = (!first).then(|| &self.sums[at..at + n_k]);
+                    self.x_ln_x[i + r] =
+                        mean_x_ln_x_of_heads_before(sum, probs, n_k, seen, self.count);
+                } else if first {
+                    // As far as the sums are read, the zeros past the last visible key
+                    // included: the buffer holds whatever the last call left.
+                    let len = readable_prefix_len(n_k, seen);
+                    add_heads(&mut self.sums[at..at + len], true, probs);
+                } else {
+                    add_heads(&mut self.sums[at..at + seen], false, probs);
+                }
+            }
+            i += rows;
+        }
+        outs
+    }
+}
+
+/// `sum[j] = sum[j] + p₀[j] + p₁[j] + …` in that order (with `start`, `p₀[j] + p₁[j] + …`, the
+/// old value unread), [`LANES`] values at a time.
+#[inline(always)]
+fn add_heads(sum: &mut [f32], start: bool, probs: &[&[f32]]) {
+    let n = sum.len();
+    let (from, rest): (Option<&[f32]>, &[&[f32]]) = if start {
+        (Some(probs[0]), &probs[1..])
+    } else {
+        (None, probs)
+    };
+    let whole = n - n % LANES;
+    for at in (0..whole).step_by(LANES) {
+        let dst = &mut sum[at..at + LANES];
+        let mut t: [f32; LANES] = match from {
+            Some(p) => p[at..at + LANES].try_into().expect("one chunk"),
+            None => (&*dst).try_into().expect("one chunk"),
+        };
+        for p in rest {
+            for (t, &x) in t.iter_mut().zip(&p[at..at + LANES]) {
+                *t += x;
+            }
+        }
+        dst.copy_from_slice(&t);
+    }
+    for j in whole..n {
+        let first = from.map_or(sum[j], |p| p[j]);
+        sum[j] = rest.iter().fold(first, |t, p| t + p[j]);
     }
 }
 
@@ -1524,10 +1557,17 @@ mod tests {
 
     /// Split by row blocks, with the head-averaged sums: the same output and kept rows, to the
     /// bit, as the head-parallel kernel, and the sums of its probabilities averaged over the
-    /// heads in order, at every width; over more rows than one task takes, in two batches.
+    /// heads in order, at every width; over more rows than one task takes, in two batches; with
+    /// the heads in one group, and in three (first, middle, last: `HEAD_GROUP`).
     #[test]
     fn entropy_attention_is_the_head_parallel_one() {
-        let (batch, heads, kv_heads, n_q, n_k, hd) = (2, 4, 2, 150, 75, 12);
+        const _: () = assert!(4 <= HEAD_GROUP && 2 * HEAD_GROUP < 20);
+        entropy_attention_matches(4, 2);
+        entropy_attention_matches(20, 4);
+    }
+
+    fn entropy_attention_matches(heads: usize, kv_heads: usize) {
+        let (batch, n_q, n_k, hd) = (2, 150, 75, 12);
         let q = values(batch * heads * n_q * hd, 11);
         let k = values(batch * kv_heads * n_k * hd, 12);
         let v = values(batch * kv_heads * n_k * hd, 13);
@@ -1588,16 +1628,20 @@ mod tests {
         for width in [Width::Widest, Width::Avx2, Width::Baseline] {
             let mut kept = vec![7.0; 5];
             let got = entropy_on(&input(Some(keep.clone())), &mut kept, &mut scratch, width);
-            assert_eq!(bits(&got.out), bits(&out), "{width:?}");
-            assert_eq!(bits(&kept), bits(&kept_want), "{width:?}");
+            assert_eq!(bits(&got.out), bits(&out), "{heads} heads, {width:?}");
+            assert_eq!(bits(&kept), bits(&kept_want), "{heads} heads, {width:?}");
             let sums: Vec<u64> = got.mean_x_ln_x.iter().map(|x| x.to_bits()).collect();
-            assert_eq!(sums, want, "{width:?}");
-            // No kept rows: the heads add into the sums inside the kernel.
+            assert_eq!(sums, want, "{heads} heads, {width:?}");
+            // No kept rows: the heads are added where they are made, a group at a time.
             scratch.fill(f32::NAN);
             let fused = entropy_on(&input(None), &mut Vec::new(), &mut scratch, width);
-            assert_eq!(bits(&fused.out), bits(&out), "{width:?}, fused");
+            assert_eq!(
+                bits(&fused.out),
+                bits(&out),
+                "{heads} heads, {width:?}, fused"
+            );
             let sums: Vec<u64> = fused.mean_x_ln_x.iter().map(|x| x.to_bits()).collect();
-            assert_eq!(sums, want, "{width:?}, fused");
+            assert_eq!(sums, want, "{heads} heads, {width:?}, fused");
         }
     }
 

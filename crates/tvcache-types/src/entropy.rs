@@ -148,25 +148,49 @@ pub fn mean_x_ln_x_before(row: &[f32], nonzero: usize, count: f32) -> f32 {
     scaled_x_ln_x(readable_prefix(row, nonzero), |x| x / count)
 }
 
-/// [`mean_x_ln_x_before`] of `row + add` (element by element, one rounding each) without
-/// writing the sum: the last head of a head sum adds its probabilities and takes the sums in
-/// one pass. Both rows are zero from `nonzero` on (causally masked probabilities), and `add`
-/// is at least as long as the entries read.
+/// [`mean_x_ln_x_before`] of a head sum finished in the same pass, without writing it: the
+/// row read is `sum + heads[0] + heads[1] + …`, added element by element in that order, one
+/// rounding each (without `sum`, `heads[0] + heads[1] + …`), so the bits are those of adding
+/// the rows first and then taking [`mean_x_ln_x_before`] of a row of `len` entries. Every row
+/// is zero from `nonzero` on (causally masked probabilities) and holds at least the
+/// [`readable_prefix_len`]`(len, nonzero)` entries read; `heads` is not empty.
 #[inline(always)]
-pub fn mean_x_ln_x_of_sum_before(row: &[f32], add: &[f32], nonzero: usize, count: f32) -> f32 {
-    let read = readable_prefix(row, nonzero);
-    let add = &add[..read.len()];
+pub fn mean_x_ln_x_of_heads_before(
+    sum: Option<&[f32]>,
+    heads: &[&[f32]],
+    len: usize,
+    nonzero: usize,
+    count: f32,
+) -> f32 {
+    let read = readable_prefix_len(len, nonzero);
+    let (first, rest): (&[f32], &[&[f32]]) = match sum {
+        Some(sum) => (&sum[..read], heads),
+        None => (&heads[0][..read], &heads[1..]),
+    };
+    heads_x_ln_x(first, rest, read, |x| x / count)
+}
+
+/// `Σ y ln y` of `y = scale(first + rest[0] + rest[1] + …)` over the first `read` entries, in
+/// [`LANES`] partial sums added in lane order, then the tail: [`scaled_x_ln_x`]'s order.
+#[inline(always)]
+fn heads_x_ln_x(first: &[f32], rest: &[&[f32]], read: usize, scale: impl Fn(f32) -> f32) -> f32 {
+    let value = |j: usize| rest.iter().fold(first[j], |t, h| t + h[j]);
     let mut xlx = [0.0f32; LANES];
-    let chunks = read.chunks_exact(LANES).zip(add.chunks_exact(LANES));
-    for (chunk, more) in chunks {
+    let whole = read - read % LANES;
+    for at in (0..whole).step_by(LANES) {
+        let mut t: [f32; LANES] = first[at..at + LANES].try_into().expect("one chunk");
+        for h in rest {
+            for (t, &p) in t.iter_mut().zip(&h[at..at + LANES]) {
+                *t += p;
+            }
+        }
         for i in 0..LANES {
-            xlx[i] += x_ln_x((chunk[i] + more[i]) / count);
+            xlx[i] += x_ln_x(scale(t[i]));
         }
     }
     let mut h: f32 = xlx.iter().sum();
-    let whole = read.len() - read.len() % LANES;
-    for (&x, &y) in read[whole..].iter().zip(&add[whole..]) {
-        h += x_ln_x((x + y) / count);
+    for j in whole..read {
+        h += x_ln_x(scale(value(j)));
     }
     h
 }
@@ -305,7 +329,7 @@ mod tests {
     }
 
     #[test]
-    fn the_sum_of_two_rows_is_added_first_to_the_bit() {
+    fn the_head_sum_is_added_first_to_the_bit() {
         for n in [1, 15, 16, 17, 40, 282] {
             for nonzero in [0, 1, n / 2, n] {
                 let part = |seed: usize| -> Vec<f32> {
@@ -319,14 +343,22 @@ mod tests {
                         })
                         .collect()
                 };
-                let (row, add) = (part(0)[..n].to_vec(), part(5));
+                let (row, add, more) = (part(0)[..n].to_vec(), part(5), part(11));
                 let added: Vec<f32> = row.iter().zip(&add).map(|(&x, &y)| x + y).collect();
+                let thrice: Vec<f32> = added.iter().zip(&more).map(|(&x, &y)| x + y).collect();
                 for count in [1.0f32, 3.0, 8.0] {
-                    assert_eq!(
-                        mean_x_ln_x_of_sum_before(&row, &add, nonzero, count).to_bits(),
-                        mean_x_ln_x_before(&added, nonzero, count).to_bits(),
-                        "n {n}, {nonzero}, {count}"
-                    );
+                    let want = mean_x_ln_x_before(&added, nonzero, count).to_bits();
+                    let got = mean_x_ln_x_of_heads_before(Some(&row), &[&add], n, nonzero, count);
+                    assert_eq!(got.to_bits(), want, "n {n}, {nonzero}, {count}");
+                    let got = mean_x_ln_x_of_heads_before(None, &[&row, &add], n, nonzero, count);
+                    assert_eq!(got.to_bits(), want, "n {n}, {nonzero}, {count}, no sum");
+                    let want = mean_x_ln_x_before(&thrice, nonzero, count).to_bits();
+                    let got =
+                        mean_x_ln_x_of_heads_before(Some(&row), &[&add, &more], n, nonzero, count);
+                    assert_eq!(got.to_bits(), want, "n {n}, {nonzero}, {count}, three");
+                    let one = mean_x_ln_x_of_heads_before(None, &[&row], n, nonzero, count);
+                    let want = mean_x_ln_x_before(&row, nonzero, count).to_bits();
+                    assert_eq!(one.to_bits(), want, "n {n}, {nonzero}, {count}, one");
                 }
             }
         }
