@@ -206,7 +206,7 @@ fn check_model(root: &Path, model: &str, work: &Path, report_only: bool) -> Resu
         ),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound && !report_only => {
             std::fs::create_dir_all(work)?;
-            std::fs::write(&path, format!("{digest}\n"))
+            tvcache_fs::atomic_write(&path, format!("{digest}\n").as_bytes())
                 .with_context(|| format!("writing {}", path.display()))
         }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
@@ -322,7 +322,8 @@ fn report(work: &Path, out: &Path, args: &ClosedLoopArgs) -> Result<()> {
         ("closed_loop.tex", latex(&rows)),
     ] {
         let path = out.join(name);
-        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        tvcache_fs::atomic_write(&path, text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
         eprintln!("wrote {}", path.display());
     }
     Ok(())

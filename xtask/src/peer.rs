@@ -81,7 +81,8 @@ pub fn bench_peer(root: &Path) -> Result<()> {
     let table = report(&runs, &versions)?;
     print!("{table}");
     let out = root.join("docs/results/peer_timing.md");
-    std::fs::write(&out, &table).with_context(|| format!("writing {}", out.display()))?;
+    tvcache_fs::atomic_write(&out, table.as_bytes())
+        .with_context(|| format!("writing {}", out.display()))?;
     println!("written to {}", out.display());
     let _ = std::fs::remove_dir_all(&scratch);
     Ok(())

@@ -182,7 +182,9 @@ pub fn reproduce(root: &Path, check: bool) -> Result<()> {
         if name.starts_with('.') {
             continue;
         }
-        std::fs::copy(entry.path(), docs.join(&name))
+        // Whole or not at all: a run killed here leaves each table old or new, never torn.
+        std::fs::read(entry.path())
+            .and_then(|bytes| tvcache_fs::atomic_write(&docs.join(&name), &bytes))
             .with_context(|| format!("copying {name} to {}", docs.display()))?;
         names.push(name);
     }
