@@ -130,48 +130,23 @@ fn bench(shape: &Shape) {
 
 fn main() {
     println!("threads: {}", rayon::current_num_threads());
-    for shape in [
-        Shape {
-            name: "small",
-            heads: 8,
-            hd: 12,
-            tokens: 282,
-            action: 8,
-            rows: 282,
-        },
-        Shape {
-            name: "deep",
-            heads: 8,
-            hd: 8,
-            tokens: 280,
-            action: 8,
-            rows: 280,
-        },
-        Shape {
-            name: "deep",
-            heads: 8,
-            hd: 8,
-            tokens: 280,
-            action: 8,
-            rows: 140,
-        },
-        Shape {
-            name: "deep",
-            heads: 8,
-            hd: 8,
-            tokens: 280,
-            action: 8,
-            rows: 70,
-        },
-        Shape {
-            name: "bench",
-            heads: 8,
-            hd: 32,
-            tokens: 301,
-            action: 8,
-            rows: 301,
-        },
+    // (name, heads, head dim, tokens, query rows); 8 action tokens each. "small" is the 8-layer
+    // policy, "deep" the bundled 32-layer one at every row, half and a quarter of them (layers
+    // after a reuse layer), "bench" the forward benchmark's configuration.
+    for (name, heads, hd, tokens, rows) in [
+        ("small", 8, 12, 282, 282),
+        ("deep", 8, 8, 280, 280),
+        ("deep", 8, 8, 280, 140),
+        ("deep", 8, 8, 280, 70),
+        ("bench", 8, 32, 301, 301),
     ] {
-        bench(&shape);
+        bench(&Shape {
+            name,
+            heads,
+            hd,
+            tokens,
+            action: 8,
+            rows,
+        });
     }
 }
