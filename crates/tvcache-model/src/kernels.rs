@@ -22,7 +22,10 @@ use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use pulp::{Scalar, Simd, WithSimd};
-use tvcache_types::entropy::{LANES, mean_x_ln_x_of_heads_before, readable_prefix_len, vectorized};
+use tvcache_types::entropy::{
+    LANES, mean_x_ln_x_of_heads_before, readable_prefix_len, rows_sum_at, rows_sum_chunk,
+    vectorized,
+};
 
 /// Query rows per block: the scores of a block share every load of the keys.
 const ROWS: usize = 4;
@@ -831,28 +834,21 @@ impl WithSimd for HeadGroup<'_> {
 #[inline(always)]
 fn add_heads(sum: &mut [f32], start: bool, probs: &[&[f32]]) {
     let n = sum.len();
-    let (from, rest): (Option<&[f32]>, &[&[f32]]) = if start {
-        (Some(probs[0]), &probs[1..])
-    } else {
-        (None, probs)
-    };
     let whole = n - n % LANES;
     for at in (0..whole).step_by(LANES) {
-        let dst = &mut sum[at..at + LANES];
-        let mut t: [f32; LANES] = match from {
-            Some(p) => p[at..at + LANES].try_into().expect("one chunk"),
-            None => (&*dst).try_into().expect("one chunk"),
+        let t = if start {
+            rows_sum_chunk(probs[0], &probs[1..], at)
+        } else {
+            rows_sum_chunk(sum, probs, at)
         };
-        for p in rest {
-            for (t, &x) in t.iter_mut().zip(&p[at..at + LANES]) {
-                *t += x;
-            }
-        }
-        dst.copy_from_slice(&t);
+        sum[at..at + LANES].copy_from_slice(&t);
     }
     for j in whole..n {
-        let first = from.map_or(sum[j], |p| p[j]);
-        sum[j] = rest.iter().fold(first, |t, p| t + p[j]);
+        sum[j] = if start {
+            rows_sum_at(probs[0], &probs[1..], j)
+        } else {
+            rows_sum_at(sum, probs, j)
+        };
     }
 }
 

@@ -174,25 +174,38 @@ pub fn mean_x_ln_x_of_heads_before(
 /// [`LANES`] partial sums added in lane order, then the tail: [`scaled_x_ln_x`]'s order.
 #[inline(always)]
 fn heads_x_ln_x(first: &[f32], rest: &[&[f32]], read: usize, scale: impl Fn(f32) -> f32) -> f32 {
-    let value = |j: usize| rest.iter().fold(first[j], |t, h| t + h[j]);
     let mut xlx = [0.0f32; LANES];
     let whole = read - read % LANES;
     for at in (0..whole).step_by(LANES) {
-        let mut t: [f32; LANES] = first[at..at + LANES].try_into().expect("one chunk");
-        for h in rest {
-            for (t, &p) in t.iter_mut().zip(&h[at..at + LANES]) {
-                *t += p;
-            }
-        }
+        let t = rows_sum_chunk(first, rest, at);
         for i in 0..LANES {
             xlx[i] += x_ln_x(scale(t[i]));
         }
     }
     let mut h: f32 = xlx.iter().sum();
     for j in whole..read {
-        h += x_ln_x(scale(value(j)));
+        h += x_ln_x(scale(rows_sum_at(first, rest, j)));
     }
     h
+}
+
+/// `first[j] + rest[0][j] + rest[1][j] + …` for the [`LANES`] entries from `at`, added in that
+/// order, one rounding each: one chunk of a head sum.
+#[inline(always)]
+pub fn rows_sum_chunk(first: &[f32], rest: &[&[f32]], at: usize) -> [f32; LANES] {
+    let mut t: [f32; LANES] = first[at..at + LANES].try_into().expect("one chunk");
+    for row in rest {
+        for (t, &p) in t.iter_mut().zip(&row[at..at + LANES]) {
+            *t += p;
+        }
+    }
+    t
+}
+
+/// `first[j] + rest[0][j] + rest[1][j] + …`, in that order: [`rows_sum_chunk`] of one entry.
+#[inline(always)]
+pub fn rows_sum_at(first: &[f32], rest: &[&[f32]], j: usize) -> f32 {
+    rest.iter().fold(first[j], |t, row| t + row[j])
 }
 
 /// The entries [`sum_x_ln_x_before`] reads: up to `nonzero` rounded up to whole [`LANES`]
