@@ -300,6 +300,47 @@ fn paraphrases_train_every_wording_and_eval_measures_held_out_ones() {
     let text = std::fs::read_to_string(&report).unwrap();
     assert!(text.contains("## Wording"), "{text}");
     assert!(text.contains("| reach-v3 | 3 |"), "{text}");
+    assert!(
+        text.contains("| reach-v3 | please move to the goal |"),
+        "{text}"
+    );
+
+    // `--wordings validation` measures the file's other list; the per-wording errors average
+    // to the task's error under the wordings.
+    let e = tvcache(&[
+        "eval",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--model",
+        out.join("model").to_str().unwrap(),
+        "--paraphrases",
+        file,
+        "--wordings",
+        "validation",
+        "--json",
+    ]);
+    assert!(e.status.success(), "{}", stderr(&e));
+    let v: serde_json::Value = serde_json::from_slice(&e.stdout).unwrap();
+    assert_eq!(v["wording_list"], "validation");
+    let w = &v["wording"][0];
+    let by: Vec<&serde_json::Value> = w["by_wording"].as_array().unwrap().iter().collect();
+    let listed = json(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join(file),
+    )["validation"]["reach-v3"]
+        .clone();
+    assert_eq!(
+        by.iter().map(|b| b["wording"].clone()).collect::<Vec<_>>(),
+        listed.as_array().unwrap().clone()
+    );
+    let mean = by.iter().map(|b| b["error"].as_f64().unwrap()).sum::<f64>() / by.len() as f64;
+    assert!((mean - w["held_out"].as_f64().unwrap()).abs() < 1e-9, "{w}");
+    let worst = by
+        .iter()
+        .map(|b| b["error"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!((worst - w["worst"].as_f64().unwrap()).abs() < 1e-12, "{w}");
 
     let bad = dir.join("bad.json");
     std::fs::write(
@@ -323,6 +364,36 @@ fn paraphrases_train_every_wording_and_eval_measures_held_out_ones() {
     );
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     assert!(!refused.exists());
+
+    // A file without validation wordings cannot be measured on them: one line, no report.
+    let held_only = dir.join("held_only.json");
+    std::fs::write(
+        &held_only,
+        r#"{"train": {"reach-v3": ["go"]}, "held_out": {"reach-v3": ["head there"]}}"#,
+    )
+    .unwrap();
+    let none = dir.join("none.md");
+    let o = tvcache(&[
+        "eval",
+        "--episodes",
+        "fixtures/episodes/reach",
+        "--model",
+        out.join("model").to_str().unwrap(),
+        "--paraphrases",
+        held_only.to_str().unwrap(),
+        "--wordings",
+        "validation",
+        "--out",
+        none.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(
+        err.contains("held_only.json: field `validation`: no wordings to measure"),
+        "{err}"
+    );
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(!none.exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

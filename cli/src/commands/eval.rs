@@ -13,8 +13,9 @@
 //!   policy that reads object and goal positions from the picture errs more; one that predicts
 //!   from the state alone does not notice. Needs two episodes of the task.
 //! - **Wording** (`--paraphrases FILE`): the same frames with each held-out wording of their
-//!   task's instruction (the file's `held_out` lists, never trained on): the action error then,
-//!   against that under the recorded instruction.
+//!   task's instruction (the file's `held_out` lists, never trained on; `--wordings validation`
+//!   its `validation` lists instead, the ones to choose a recipe on): the action error then,
+//!   against that under the recorded instruction, per task and per wording.
 //! - **Attention structure**: per layer and head, the text→vision entropy `H_l^(n)` of paper
 //!   §III-C (mean over text rows and over every step of every episode) against the uniform
 //!   maximum `ln L_v`, and the layers TVCache selects for reuse on these episodes.
@@ -61,23 +62,62 @@ pub struct EvalArgs {
     /// (`held_out`; see `train --paraphrases`).
     #[arg(long, value_name = "FILE")]
     paraphrases: Option<PathBuf>,
+    /// Which of the file's lists of wordings never trained on to measure: `held-out` (to
+    /// report a policy on) or `validation` (to choose between training recipes on, so that no
+    /// choice looks at the held-out ones).
+    #[arg(long, value_enum, default_value_t = WordingList::HeldOut, requires = "paraphrases")]
+    wordings: WordingList,
 }
 
-/// One task's action error under held-out wordings of its instruction.
+/// The list of wordings of `eval --wordings`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WordingList {
+    /// The file's `held_out` lists.
+    #[default]
+    HeldOut,
+    /// The file's `validation` lists.
+    Validation,
+}
+
+impl WordingList {
+    /// How the report names the list's wordings.
+    fn adjective(self) -> &'static str {
+        match self {
+            WordingList::HeldOut => "held-out",
+            WordingList::Validation => "validation",
+        }
+    }
+}
+
+/// One wording's action error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WordingError {
+    /// The wording.
+    pub wording: String,
+    /// The mean error over the task's frames under it.
+    pub error: f64,
+}
+
+/// One task's action error under wordings of its instruction never trained on (held out, or
+/// for validation: [`PolicyReport::wording_list`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WordingErrors {
     /// Task name.
     pub task: String,
-    /// Held-out wordings.
+    /// Wordings.
     pub wordings: usize,
     /// Frames judged (each under every wording).
     pub frames: usize,
     /// Under the recorded instruction.
     pub recorded: f64,
-    /// Under the held-out wordings, over every frame and wording.
+    /// Under the wordings, over every frame and wording (the name is the default list's).
     pub held_out: f64,
     /// The worst wording's mean error.
     pub worst: f64,
+    /// Each wording's mean error, in the file's order.
+    #[serde(default)]
+    pub by_wording: Vec<WordingError>,
 }
 
 /// One task's auxiliary-head errors, per privileged-state dimension.
@@ -136,9 +176,12 @@ pub struct PolicyReport {
     pub retention: f64,
     /// Per layer: the fraction of TVCache's queries that chose it as a reuse layer.
     pub reuse_layer_share: Vec<f64>,
-    /// Per task with held-out wordings (`--paraphrases`).
+    /// Per task with wordings in the measured list (`--paraphrases`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub wording: Vec<WordingErrors>,
+    /// Which list `wording` measured (`--wordings`).
+    #[serde(default)]
+    pub wording_list: WordingList,
     /// Per task whose every episode carries `privileged` rows of the auxiliary head's width,
     /// then `overall` (none without the head).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -221,11 +264,30 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let retention = Retention::new(args.retention)
         .with_context(|| format!("--retention: {}", args.retention))?;
     let held_out = match &args.paraphrases {
-        Some(path) => Paraphrases::load(path)?.held_out,
+        Some(path) => {
+            let p = Paraphrases::load(path)?;
+            let list = match args.wordings {
+                WordingList::HeldOut => p.held_out,
+                WordingList::Validation => p.validation,
+            };
+            if list.values().all(Vec::is_empty) {
+                bail!(
+                    "{}: field `{}`: no wordings to measure (--wordings {})",
+                    path.display(),
+                    match args.wordings {
+                        WordingList::HeldOut => "held_out",
+                        WordingList::Validation => "validation",
+                    },
+                    args.wordings.adjective()
+                );
+            }
+            list
+        }
         None => BTreeMap::new(),
     };
     let session = Session::open(&args.replay)?;
-    let report = evaluate(&session, retention, &held_out)?;
+    let mut report = evaluate(&session, retention, &held_out)?;
+    report.wording_list = args.wordings;
     let text = if args.json {
         serde_json::to_string_pretty(&report)? + "\n"
     } else {
@@ -238,7 +300,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Builds the report; `held_out` holds, per task, the wordings of the wording measurement.
+/// Builds the report; `held_out` holds, per task, the wordings of the wording measurement
+/// (the report names them held out; the caller sets [`PolicyReport::wording_list`]).
 pub fn evaluate(
     session: &Session,
     retention: Retention,
@@ -443,6 +506,14 @@ pub fn evaluate(
                 recorded: e.policy / n,
                 held_out: per_wording.iter().sum::<f64>() / (n * wordings.len() as f64),
                 worst: per_wording.iter().fold(0.0f64, |m, &x| m.max(x / n)),
+                by_wording: wordings
+                    .iter()
+                    .zip(&per_wording)
+                    .map(|(w, &e)| WordingError {
+                        wording: w.clone(),
+                        error: e / n,
+                    })
+                    .collect(),
             });
         }
         rows.push(e);
@@ -578,6 +649,7 @@ pub fn evaluate(
             .map(|&c| c as f64 / queries.max(1) as f64)
             .collect(),
         wording,
+        wording_list: WordingList::HeldOut,
         aux: aux_rows,
         depth,
     })
@@ -632,14 +704,25 @@ pub fn markdown(r: &PolicyReport) -> String {
     }
     if !r.wording.is_empty() {
         let _ = writeln!(s, "\n## Wording\n");
+        let (text, head) = match r.wording_list {
+            WordingList::HeldOut => (
+                "each held-out wording of the task's instruction (never trained on)",
+                "held out",
+            ),
+            WordingList::Validation => (
+                "each wording of the task's instruction in the file's `validation` list (never \
+                 trained on; the list to choose between training recipes on)",
+                "validation",
+            ),
+        };
         let _ = writeln!(
             s,
-            "The same frames with each held-out wording of the task's instruction (never \
-             trained on): the action error then, against that under the recorded instruction.\n"
+            "The same frames with {text}: the action error then, against that under the \
+             recorded instruction.\n"
         );
         let _ = writeln!(
             s,
-            "| task | wordings | frames | recorded: error | held out: error | held out / recorded | worst wording |"
+            "| task | wordings | frames | recorded: error | {head}: error | {head} / recorded | worst wording |"
         );
         let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|");
         for w in &r.wording {
@@ -654,6 +737,23 @@ pub fn markdown(r: &PolicyReport) -> String {
                 w.held_out / w.recorded.max(1e-12),
                 w.worst
             );
+        }
+        if r.wording.iter().any(|w| !w.by_wording.is_empty()) {
+            let _ = writeln!(s, "\nPer wording:\n");
+            let _ = writeln!(s, "| task | wording | error | / recorded |");
+            let _ = writeln!(s, "|---|---|---:|---:|");
+            for w in &r.wording {
+                for b in &w.by_wording {
+                    let _ = writeln!(
+                        s,
+                        "| {} | {} | {:.4} | {:.2} |",
+                        w.task,
+                        b.wording.replace('|', "\\|"),
+                        b.error,
+                        b.error / w.recorded.max(1e-12)
+                    );
+                }
+            }
         }
     }
     if let Some(first) = r.aux.first() {

@@ -1,15 +1,19 @@
 //! The paraphrase file of `train --paraphrases` and `eval --paraphrases`: per task, other
-//! wordings of its instruction to train on, and wordings never trained on to evaluate with.
+//! wordings of its instruction to train on, and two lists of wordings never trained on to
+//! evaluate with: `validation`, to choose between training recipes on, and `held_out`, to
+//! report the chosen one on (so that no choice has looked at it).
 //!
 //! ```json
 //! {
-//!   "train":    { "reach-v3": ["reach the goal position", "move the gripper to the goal", …] },
-//!   "held_out": { "reach-v3": ["bring the hand over to the target spot", …] }
+//!   "train":      { "reach-v3": ["reach the goal position", "move the gripper to the goal", …] },
+//!   "validation": { "reach-v3": ["bring your hand to the goal spot", …] },
+//!   "held_out":   { "reach-v3": ["bring the hand over to the target spot", …] }
 //! }
 //! ```
 //!
-//! Tasks are the episodes' `task` names. A held-out sentence may not also be a training one
-//! (of any task): it would then not measure wording the policy never saw.
+//! Tasks are the episodes' `task` names. A held-out or validation sentence may not also be a
+//! training one (of any task): it would then not measure wording the policy never saw; and a
+//! validation sentence may not be a held-out one, which would then have steered a choice.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -27,19 +31,28 @@ pub struct Paraphrases {
     /// Per task, instructions to train on besides each episode's recorded one.
     #[serde(default)]
     pub train: BTreeMap<String, Vec<String>>,
-    /// Per task, instructions never trained on, for `eval`.
+    /// Per task, instructions never trained on, for `eval` (the default list).
     #[serde(default)]
     pub held_out: BTreeMap<String, Vec<String>>,
+    /// Per task, instructions never trained on and not held out, for `eval --wordings
+    /// validation`: the list that choices between recipes are made on.
+    #[serde(default)]
+    pub validation: BTreeMap<String, Vec<String>>,
 }
 
 impl Paraphrases {
-    /// Reads and checks `path`: no sentence is empty, and none is both held out and trained on.
+    /// Reads and checks `path`: no sentence is empty, none held out or for validation is also
+    /// trained on, and none is both for validation and held out.
     pub fn load(path: &Path) -> Result<Self> {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let p: Paraphrases =
             serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        for (field, lists) in [("train", &p.train), ("held_out", &p.held_out)] {
+        for (field, lists) in [
+            ("train", &p.train),
+            ("held_out", &p.held_out),
+            ("validation", &p.validation),
+        ] {
             for (task, sentences) in lists {
                 if let Some(i) = sentences.iter().position(|s| s.trim().is_empty()) {
                     bail!(
@@ -49,16 +62,36 @@ impl Paraphrases {
                 }
             }
         }
-        for (task, sentences) in &p.held_out {
-            for (i, s) in sentences.iter().enumerate() {
-                if p.train.values().flatten().any(|t| t.trim() == s.trim()) {
-                    bail!(
-                        "{}: field `held_out.{task}[{i}]`: {s:?} is also a training instruction",
-                        path.display()
-                    );
+        let clash = |field: &str,
+                     lists: &BTreeMap<String, Vec<String>>,
+                     other: &BTreeMap<String, Vec<String>>,
+                     what: &str|
+         -> Result<()> {
+            for (task, sentences) in lists {
+                for (i, s) in sentences.iter().enumerate() {
+                    if other.values().flatten().any(|t| t.trim() == s.trim()) {
+                        bail!(
+                            "{}: field `{field}.{task}[{i}]`: {s:?} is also {what}",
+                            path.display()
+                        );
+                    }
                 }
             }
-        }
+            Ok(())
+        };
+        clash("held_out", &p.held_out, &p.train, "a training instruction")?;
+        clash(
+            "validation",
+            &p.validation,
+            &p.train,
+            "a training instruction",
+        )?;
+        clash(
+            "validation",
+            &p.validation,
+            &p.held_out,
+            "a held-out instruction",
+        )?;
         Ok(p)
     }
 }
@@ -96,6 +129,22 @@ mod tests {
         check(
             r#"{"train": {"b": ["x y"]}, "held_out": {"a": ["x y"]}}"#,
             Some("field `held_out.a[0]`: \"x y\" is also a training instruction"),
+        );
+        check(
+            r#"{"train": {"a": ["x"]}, "validation": {"a": ["v", ""]}}"#,
+            Some("field `validation.a[1]`: an empty instruction"),
+        );
+        check(
+            r#"{"train": {"a": ["x"]}, "validation": {"b": ["x"]}}"#,
+            Some("field `validation.b[0]`: \"x\" is also a training instruction"),
+        );
+        check(
+            r#"{"train": {"a": ["x"]}, "held_out": {"a": ["z"]}, "validation": {"a": [" z"]}}"#,
+            Some("field `validation.a[0]`: \" z\" is also a held-out instruction"),
+        );
+        check(
+            r#"{"train": {"a": ["x"]}, "held_out": {"a": ["z"]}, "validation": {"a": ["v"]}}"#,
+            None,
         );
         check(r#"{"trian": {}}"#, Some("unknown field `trian`"));
     }
