@@ -52,17 +52,22 @@ fn json(path: &std::path::Path) -> serde_json::Value {
 
 /// `tvcache eval` of `model` on the bundled reach episodes into `report`; the report's text.
 fn eval_reach(model: &std::path::Path, report: &std::path::Path) -> String {
-    let o = tvcache(&[
+    let o = eval_on_reach(model, &["--out", report.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::read_to_string(report).unwrap()
+}
+
+/// `tvcache eval` of `model` on the bundled reach episodes, with `args` after.
+fn eval_on_reach(model: &std::path::Path, args: &[&str]) -> std::process::Output {
+    let mut all = vec![
         "eval",
         "--episodes",
         "fixtures/episodes/reach",
         "--model",
         model.to_str().unwrap(),
-        "--out",
-        report.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    std::fs::read_to_string(report).unwrap()
+    ];
+    all.extend_from_slice(args);
+    tvcache(&all)
 }
 
 fn losses(path: &std::path::Path) -> Vec<f64> {
@@ -285,17 +290,10 @@ fn paraphrases_train_every_wording_and_eval_measures_held_out_ones() {
     );
 
     let report = dir.join("policy.md");
-    let e = tvcache(&[
-        "eval",
-        "--episodes",
-        "fixtures/episodes/reach",
-        "--model",
-        out.join("model").to_str().unwrap(),
-        "--paraphrases",
-        file,
-        "--out",
-        report.to_str().unwrap(),
-    ]);
+    let e = eval_on_reach(
+        &out.join("model"),
+        &["--paraphrases", file, "--out", report.to_str().unwrap()],
+    );
     assert!(e.status.success(), "{}", stderr(&e));
     let text = std::fs::read_to_string(&report).unwrap();
     assert!(text.contains("## Wording"), "{text}");
@@ -307,18 +305,10 @@ fn paraphrases_train_every_wording_and_eval_measures_held_out_ones() {
 
     // `--wordings validation` measures the file's other list; the per-wording errors average
     // to the task's error under the wordings.
-    let e = tvcache(&[
-        "eval",
-        "--episodes",
-        "fixtures/episodes/reach",
-        "--model",
-        out.join("model").to_str().unwrap(),
-        "--paraphrases",
-        file,
-        "--wordings",
-        "validation",
-        "--json",
-    ]);
+    let e = eval_on_reach(
+        &out.join("model"),
+        &["--paraphrases", file, "--wordings", "validation", "--json"],
+    );
     assert!(e.status.success(), "{}", stderr(&e));
     let v: serde_json::Value = serde_json::from_slice(&e.stdout).unwrap();
     assert_eq!(v["wording_list"], "validation");
@@ -373,19 +363,17 @@ fn paraphrases_train_every_wording_and_eval_measures_held_out_ones() {
     )
     .unwrap();
     let none = dir.join("none.md");
-    let o = tvcache(&[
-        "eval",
-        "--episodes",
-        "fixtures/episodes/reach",
-        "--model",
-        out.join("model").to_str().unwrap(),
-        "--paraphrases",
-        held_only.to_str().unwrap(),
-        "--wordings",
-        "validation",
-        "--out",
-        none.to_str().unwrap(),
-    ]);
+    let o = eval_on_reach(
+        &out.join("model"),
+        &[
+            "--paraphrases",
+            held_only.to_str().unwrap(),
+            "--wordings",
+            "validation",
+            "--out",
+            none.to_str().unwrap(),
+        ],
+    );
     assert_eq!(o.status.code(), Some(1));
     let err = stderr(&o);
     assert!(
