@@ -31,7 +31,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
 use tvcache_heads::{ScoreWeights, score_heads};
@@ -70,7 +70,7 @@ pub struct EvalArgs {
 }
 
 /// The list of wordings of `eval --wordings`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum WordingList {
     /// The file's `held_out` lists.
@@ -81,11 +81,19 @@ pub enum WordingList {
 }
 
 impl WordingList {
-    /// How the report names the list's wordings.
-    fn adjective(self) -> &'static str {
+    /// The paraphrase file's field that holds the list.
+    fn field(self) -> &'static str {
         match self {
-            WordingList::HeldOut => "held-out",
+            WordingList::HeldOut => "held_out",
             WordingList::Validation => "validation",
+        }
+    }
+
+    /// The list's wordings in `p`.
+    fn of(self, p: Paraphrases) -> BTreeMap<String, Vec<String>> {
+        match self {
+            WordingList::HeldOut => p.held_out,
+            WordingList::Validation => p.validation,
         }
     }
 }
@@ -263,22 +271,18 @@ fn mae(a: &[f32], b: &[f32]) -> f64 {
 pub fn run(args: &EvalArgs) -> Result<()> {
     let retention = Retention::new(args.retention)
         .with_context(|| format!("--retention: {}", args.retention))?;
-    let held_out = match &args.paraphrases {
+    let wordings = match &args.paraphrases {
         Some(path) => {
-            let p = Paraphrases::load(path)?;
-            let list = match args.wordings {
-                WordingList::HeldOut => p.held_out,
-                WordingList::Validation => p.validation,
-            };
+            let list = args.wordings.of(Paraphrases::load(path)?);
             if list.values().all(Vec::is_empty) {
                 bail!(
                     "{}: field `{}`: no wordings to measure (--wordings {})",
                     path.display(),
-                    match args.wordings {
-                        WordingList::HeldOut => "held_out",
-                        WordingList::Validation => "validation",
-                    },
-                    args.wordings.adjective()
+                    args.wordings.field(),
+                    args.wordings
+                        .to_possible_value()
+                        .expect("no variant is skipped")
+                        .get_name()
                 );
             }
             list
@@ -286,8 +290,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         None => BTreeMap::new(),
     };
     let session = Session::open(&args.replay)?;
-    let mut report = evaluate(&session, retention, &held_out)?;
-    report.wording_list = args.wordings;
+    let report = evaluate(&session, retention, &wordings, args.wordings)?;
     let text = if args.json {
         serde_json::to_string_pretty(&report)? + "\n"
     } else {
@@ -300,12 +303,13 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Builds the report; `held_out` holds, per task, the wordings of the wording measurement
-/// (the report names them held out; the caller sets [`PolicyReport::wording_list`]).
+/// Builds the report; `listed` holds, per task, the wordings of the wording measurement,
+/// taken from the file's `list`.
 pub fn evaluate(
     session: &Session,
     retention: Retention,
-    held_out: &BTreeMap<String, Vec<String>>,
+    listed: &BTreeMap<String, Vec<String>>,
+    list: WordingList,
 ) -> Result<PolicyReport> {
     let model = &session.model;
     let cfg = model.config();
@@ -321,7 +325,7 @@ pub fn evaluate(
         sums: vec![vec![0.0; heads]; layers],
         steps: 0,
     };
-    let wordings_of = |task: &str| held_out.get(task).map_or(&[][..], Vec::as_slice);
+    let wordings_of = |task: &str| listed.get(task).map_or(&[][..], Vec::as_slice);
     // The auxiliary head's error, for a task whose every episode has the state it predicts.
     let aux_dim = cfg.aux_dim;
     let aux_task = |idx: &[usize]| {
@@ -649,7 +653,7 @@ pub fn evaluate(
             .map(|&c| c as f64 / queries.max(1) as f64)
             .collect(),
         wording,
-        wording_list: WordingList::HeldOut,
+        wording_list: list,
         aux: aux_rows,
         depth,
     })
